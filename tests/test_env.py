@@ -128,6 +128,11 @@ def test_rollout_with_P_policy_batched_and_unbatched():
         single = env1.rollout(3, policy, tensordict=env1.reset(start[0].select("state", "goal_state")), auto_reset=False)
     assert single.shape == torch.Size([3])
     assert torch.equal(single["action"], rollout["action"][0])
+    # batched, with the module's own primer (its zeros follow the reset's batch shape)
+    env2 = TransformedEnv(LatentPlanningEnv(ddn, horizon=3), policy.make_tensordict_primer())
+    with torch.no_grad():
+        batched = env2.rollout(3, policy, tensordict=env2.reset(start.select("state", "goal_state")), auto_reset=False)
+    assert torch.equal(batched["action"], rollout["action"])
 
 
 def test_bad_inputs():

@@ -36,8 +36,8 @@ only the state entries (the four above) to the base env's reset, so through tran
 :meth:`LatentPlanningEnv.encode_queries` turns observations into them.
 
 To run P as a policy, add its recurrent state to the env with a primer. ``ActionPrior``'s own
-``make_tensordict_primer()`` works for unbatched resets; for batched resets of this batch-size-()
-env use :func:`recurrent_state_primer`, whose zeros take the batch shape of each reset:
+``make_tensordict_primer()`` (also reachable as :func:`recurrent_state_primer`) makes zeros of the
+batch shape of each reset, so batched resets of this batch-size-() env work:
 
 Examples:
     >>> import torch
@@ -86,25 +86,13 @@ def squared_distance(state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
     return torch.linalg.vector_norm(state - goal, dim=-1).square()
 
 
-def recurrent_state_primer(action_prior, key: str | None = None):
-    """A ``TensorDictPrimer`` for P's recurrent state that works for resets of any batch shape.
+def recurrent_state_primer(action_prior):
+    """The ``TensorDictPrimer`` for P's recurrent state (``action_prior.make_tensordict_primer()``).
 
-    ``TensorDictPrimer`` with a constant default builds values of the spec's shape, which breaks a
-    batched reset of a non-batch-locked env; here the zeros are made for the shape of each reset.
-    ``action_prior`` is an :class:`~ddn_rl.modules.ActionPrior` (``ddn.action_prior_module()``).
+    ``action_prior`` is an :class:`~ddn_rl.modules.ActionPrior` (``ddn.action_prior_module()``); its
+    primer makes zeros for the shape of each reset, so batched resets of this env work.
     """
-    from torchrl.envs import TensorDictPrimer
-
-    key = key or action_prior.recurrent_state_key
-    rnn = action_prior.conjugate_dynamics
-    shape = (rnn.num_layers, rnn.hidden_size)
-
-    def zeros(reset: torch.Tensor) -> TensorDict:
-        return TensorDict({key: torch.zeros(*reset.shape, *shape, device=reset.device)}, reset.shape)
-
-    return TensorDictPrimer(
-        Composite({key: Unbounded(shape=shape)}), default_value=zeros, single_default_value=True, expand_specs=True
-    )
+    return action_prior.make_tensordict_primer()
 
 
 class _IdentityWorldModel(TensorDictModuleBase):

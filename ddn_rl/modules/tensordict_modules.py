@@ -119,11 +119,23 @@ class ActionPrior(TensorDictModuleBase):
         return tensordict
 
     def make_tensordict_primer(self):
-        """A ``TensorDictPrimer`` that adds ``recurrent_state`` ``[num_layers, hidden]`` to an env's specs."""
-        from torchrl.data import Unbounded
+        """A ``TensorDictPrimer`` that adds ``recurrent_state`` ``[num_layers, hidden]`` to an env's specs.
+
+        The zeros are made for the batch shape of each reset, so batched resets of a non-batch-locked,
+        batch-size-() env (such as :class:`~ddn_rl.envs.LatentPlanningEnv`) work too; a constant
+        default would be built at the spec's shape and fail there.
+        """
+        import torch
+        from tensordict import TensorDict
+        from torchrl.data import Composite, Unbounded
         from torchrl.envs import TensorDictPrimer
 
-        p = self.conjugate_dynamics
+        key = self.recurrent_state_key
+        shape = (self.conjugate_dynamics.num_layers, self.conjugate_dynamics.hidden_size)
+
+        def zeros(reset: torch.Tensor) -> TensorDict:
+            return TensorDict({key: torch.zeros(*reset.shape, *shape, device=reset.device)}, reset.shape)
+
         return TensorDictPrimer(
-            {self.recurrent_state_key: Unbounded(shape=(p.num_layers, p.hidden_size))}, expand_specs=True
+            Composite({key: Unbounded(shape=shape)}), default_value=zeros, single_default_value=True, expand_specs=True
         )
