@@ -123,6 +123,23 @@ def test_factorised_successors_match_transition(overrides):
     assert torch.allclose(fast, ref, atol=1e-5)
 
 
+@pytest.mark.parametrize("overrides", [{}, {"residual": True}, {"learned_variance": True}, {"forward_layers": 1}, {"forward_layers": 3}])
+@pytest.mark.parametrize("mode, prior_weight", [("ddn", 0.0), ("ddn", 2.0), ("no_p", 0.0), ("no_t", 0.0)])
+def test_expand_matches_successors_and_score(overrides, mode, prior_weight):
+    ddn = make_ddn(**overrides)
+    search = LatentSearch(ddn, mode=mode, prior_weight=prior_weight)
+    ctx = search.context()
+    x, goal = torch.randn(3, 2, L), torch.randn(3, 1, 1, L)
+    actions, cum = torch.randint(0, A, (3, 2, 5)), torch.randn(3, 2, 5)
+    with torch.no_grad():
+        states = search.successors(ctx, x, actions)
+        scores = search.score(states, goal, cum)
+        values, fast_scores, goal_relative = search.expand(ctx, x, actions, goal, cum)
+        assert goal_relative == (mode != "no_t" and overrides.get("forward_layers", 2) > 1)
+        assert torch.allclose(values + goal if goal_relative else values, states, atol=1e-5)
+        assert torch.allclose(fast_scores, scores, rtol=1e-5, atol=1e-5)
+
+
 @pytest.mark.parametrize("layers", [1, 2, 3])
 def test_factorised_prior_matches_propose(layers):
     ddn = make_ddn(prior_layers=layers)

@@ -74,7 +74,7 @@ class BeamPlanner(LatentMPCPlanner):
         prior_weight: float = 0.0,
         expansion: str = "topk",
         mode: str | None = None,
-        chunk_size: int | None = 16,
+        chunk_size: int | None = 32,
         workers: int | None = None,
         action_key="action",
     ):
@@ -148,12 +148,14 @@ class BeamPlanner(LatentMPCPlanner):
             if t == 0 and next_hidden is not None:
                 root_hidden = next_hidden[:, 0]
             cand_actions, cand_log_prior = search.candidates(log_prior, k, self.expansion)  # [q, n, k]
-            cand_states = search.successors(ctx, state, cand_actions, reuse=True)  # [q, n, k, L], scratch
             cand_cum = cum[:, :, None] + cand_log_prior
-            scores = search.score(cand_states, goal[:, :, None], cand_cum, ctx).reshape(q, -1)  # [q, n·k]
-            best, index = scores.topk(min(self.beam_width, scores.shape[1]), dim=1)  # best first
+            # [q, n, k, L] in scratch memory (the successors, or their offsets to the goal), [q, n, k]
+            cand_values, scores, goal_relative = search.expand(ctx, state, cand_actions, goal[:, :, None], cand_cum)
+            best, index = scores.reshape(q, -1).topk(min(self.beam_width, scores[0].numel()), dim=1)  # best first
             parent = torch.div(index, cand_actions.shape[-1], rounding_mode="floor")
-            state = cand_states.reshape(q, -1, latent)[rows, index]
+            state = cand_values.reshape(q, -1, latent)[rows, index]
+            if goal_relative:
+                state += goal
             prev = cand_actions.reshape(q, -1)[rows, index]
             cum = cand_cum.reshape(q, -1)[rows, index]
             hidden = None if next_hidden is None else next_hidden[rows, parent]

@@ -99,7 +99,8 @@ class SearchContext:
     """Per-search precomputations (recomputed on each search: the weights may have changed)."""
 
     action_table: torch.Tensor | None  # g(a) projected by T's first layer (+ bias) [A+1, hidden]
-    prev_table: torch.Tensor | None = None  # g(a) projected by P's first GRU input weights (+ bias) [A+1, 3H]
+    prev_table: torch.Tensor | None = None  # g(a) projected by P's first GRU input weights (+ biases) [A+1, 3H]
+    prior_biases: list = field(default_factory=list)  # per GRU layer: b_ih with b_hh's r, z parts folded in [3H]
     buffers: dict = field(default_factory=dict)  # scratch memory reused across the steps of a search
 
     def buffer(self, name: str, shape: tuple, like: torch.Tensor) -> torch.Tensor:
@@ -237,10 +238,16 @@ class LatentSearch:
         if self.uses_dynamics and self._factorised:
             first = self.ddn.forward_dynamics.net[0]
             table = torch.addmm(first.bias, embeddings, first.weight[:, latent:].t())
+        biases = []
         if self.uses_prior and self._factorised_prior:
             gru = self.ddn.conjugate_dynamics.gru
-            prev_table = torch.addmm(gru.bias_ih_l0, embeddings, gru.weight_ih_l0[:, latent : 2 * latent].t())
-        return SearchContext(table, prev_table)
+            size = gru.hidden_size
+            for layer in range(gru.num_layers):
+                bias = getattr(gru, f"bias_ih_l{layer}").clone()
+                bias[: 2 * size] += getattr(gru, f"bias_hh_l{layer}")[: 2 * size]  # r, z see b_ih + b_hh only as a sum
+                biases.append(bias)
+            prev_table = torch.addmm(biases[0], embeddings, gru.weight_ih_l0[:, latent : 2 * latent].t())
+        return SearchContext(table, prev_table, biases)
 
     def log_prior(self, ctx: SearchContext, state, prev_action, goal, hidden):
         """``log P(· | state, prev_action, goal)`` ``[..., A]`` and P's next recurrent state.
@@ -260,7 +267,8 @@ class LatentSearch:
         """P's GRU step with the input ``[x, g(a_prev), x_g]`` split as ``W_x x + W_a g(a_prev) + W_g x_g``.
 
         The action term is a table lookup (:meth:`context`) and the goal term is computed once per
-        goal, not once per beam; the gates follow ``torch.nn.GRU``'s equations.
+        goal, not once per beam; the gates follow ``torch.nn.GRU``'s equations, with the r and z
+        parts of both biases summed once and the products accumulated in place.
         """
         cd = self.ddn.conjugate_dynamics
         gru = cd.gru
@@ -268,26 +276,27 @@ class LatentSearch:
         batch = state.shape[:-1]
         flat = state.reshape(-1, latent)
         w_ih = gru.weight_ih_l0
-        gates_in = torch.addmm(ctx.prev_table.index_select(0, prev_action.reshape(-1)), flat, w_ih[:, :latent].t())
-        gates_in = gates_in.view(*batch, 3 * size)
+        gates_in = ctx.prev_table.index_select(0, prev_action.reshape(-1)).addmm_(flat, w_ih[:, :latent].t())
         if cd.use_goal:
-            gates_in += goal @ w_ih[:, 2 * latent :].t()  # [..., 1 or n, 3H], broadcast over the beams
-        gates_in = gates_in.view(-1, 3 * size)
-        layers = []
+            gates_in.view(*batch, 3 * size).add_(goal @ w_ih[:, 2 * latent :].t())  # [..., 1 or n, 3H], broadcast over the beams
+        rows = gates_in.shape[0]
+        next_hidden = torch.empty(rows, gru.num_layers, size, device=state.device, dtype=state.dtype)
         for layer in range(gru.num_layers):
             h = None if hidden is None else hidden[..., layer, :].reshape(-1, size)
             w_hh, b_hh = getattr(gru, f"weight_hh_l{layer}"), getattr(gru, f"bias_hh_l{layer}")
             if layer > 0:
-                gates_in = torch.addmm(getattr(gru, f"bias_ih_l{layer}"), layers[-1], getattr(gru, f"weight_ih_l{layer}").t())
-            gates_h = b_hh.expand(gates_in.shape[0], -1) if h is None else torch.addmm(b_hh, h, w_hh.t())
-            rz = torch.sigmoid(gates_in[:, : 2 * size] + gates_h[:, : 2 * size])
-            r, z = rz[:, :size], rz[:, size:]
-            n = torch.tanh(gates_in[:, 2 * size :] + r * gates_h[:, 2 * size :])
-            layers.append(n - z * n if h is None else n + z * (h - n))  # h' = (1 - z) n + z h
-        top = layers[-1]
-        log_prior = torch.log_softmax(cd.head(top), dim=-1).view(*batch, -1)
-        next_hidden = torch.stack(layers, dim=1).view(*batch, gru.num_layers, size)
-        return log_prior, next_hidden
+                gates_in = torch.addmm(ctx.prior_biases[layer], next_hidden[:, layer - 1], getattr(gru, f"weight_ih_l{layer}").t())
+            rz = gates_in[:, : 2 * size]
+            if h is None:
+                h_n = b_hh[2 * size :].expand(rows, size).clone()
+            else:
+                rz.addmm_(h, w_hh[: 2 * size].t())
+                h_n = torch.addmm(b_hh[2 * size :], h, w_hh[2 * size :].t())
+            rz.sigmoid_()
+            n = h_n.mul_(rz[:, :size]).add_(gates_in[:, 2 * size :]).tanh_()  # tanh(W_in x + b_in + r (W_hn h + b_hn))
+            torch.lerp(n, torch.zeros_like(n) if h is None else h, rz[:, size:], out=next_hidden[:, layer])  # (1 - z) n + z h
+        log_prior = torch.log_softmax(cd.head(next_hidden[:, -1]), dim=-1).view(*batch, -1)
+        return log_prior, next_hidden.view(*batch, gru.num_layers, size)
 
     def candidates(self, log_prior: torch.Tensor, k: int, expansion: str = "topk"):
         """The ``k`` actions each node expands, ``(actions [..., k], their log P [..., k])``.
@@ -342,6 +351,50 @@ class LatentSearch:
         if fd.residual:
             mean = mean + state.unsqueeze(-2)
         return mean
+
+    def expand(self, ctx: SearchContext, state: torch.Tensor, actions: torch.Tensor, goal: torch.Tensor, cum_log_prior: torch.Tensor):
+        """Successors and plan scores of every (state, action) pair, in the context's scratch memory.
+
+        ``state [..., L]``, ``actions [..., k]``, ``goal`` broadcastable to ``[..., k, L]``, ``cum_log_prior
+        [..., k]``. Returns ``(values [..., k, L], scores [..., k], goal_relative)``: the successors are
+        ``values + goal`` if ``goal_relative`` else ``values``. Same results as :meth:`successors` then
+        :meth:`score`, but for a factorised T ending in a linear layer ``x' = W r + b`` the offset
+        ``b - x_g`` is added to ``W r`` in place, so the candidates' states are never written twice
+        (and a learned variance is not computed). The values are overwritten by the next call.
+        """
+        fd = self.ddn.forward_dynamics
+        net = None if fd is None else fd.net
+        if (
+            self.mode == "no_t"
+            or ctx.action_table is None
+            or len(net) < 2
+            or type(net[-1]) is not nn.Linear
+        ):
+            states = self.successors(ctx, state, actions, reuse=True)
+            return states, self.score(states, goal, cum_log_prior, ctx), False
+        latent = self.ddn.latent_dim
+        first, last = net[0], net[-1]
+        rows = actions.numel()
+        out = torch.index_select(ctx.action_table, 0, actions.reshape(-1), out=ctx.buffer("T0", (rows, first.out_features), state))
+        state_term = state @ first.weight[:, :latent].t()  # [..., hidden], once per state
+        offset = -goal if last.bias is None else last.bias[:latent] - goal
+        if fd.residual:
+            offset = offset + state.unsqueeze(-2)
+        out.view(*actions.shape, -1).add_(state_term.unsqueeze(-2))
+        for i, layer in enumerate(net[1:-1], start=1):
+            if type(layer) is nn.ReLU:
+                out = out.relu_()
+            elif type(layer) is nn.Linear:
+                dst = ctx.buffer(f"T{i}", (rows, layer.out_features), state)
+                out = torch.mm(out, layer.weight.t(), out=dst) if layer.bias is None else torch.addmm(layer.bias, out, layer.weight.t(), out=dst)
+            else:
+                out = layer(out)
+        values = torch.mm(out, last.weight[:latent].t(), out=ctx.buffer("T_last", (rows, latent), state))
+        values = values.view(*actions.shape, latent).add_(offset)  # x' - x_g
+        scores = torch.linalg.vector_norm(values, dim=-1).square_().neg_()
+        if self.prior_weight != 0.0:
+            scores = scores + self.prior_weight * cum_log_prior
+        return values, scores, True
 
     def score(self, state: torch.Tensor, goal: torch.Tensor, cum_log_prior: torch.Tensor, ctx: SearchContext | None = None) -> torch.Tensor:
         """The plan score (higher is better) of nodes whose newest state is ``state``.
