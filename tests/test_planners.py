@@ -154,6 +154,11 @@ def test_factorised_prior_matches_propose(layers):
             logits, ref = ddn.propose(x, prev, goal.expand(3, 4, L), hidden)
             assert torch.allclose(log_p, torch.log_softmax(logits, -1), atol=1e-5)
             assert torch.allclose(nxt, ref, atol=1e-5)
+        # children of one parent: its recurrent state broadcasts over them, with the same results
+        hidden = torch.randn(3, 1, layers, 8)
+        shared = search.log_prior(ctx, x, prev, goal, hidden)
+        expanded = search.log_prior(ctx, x, prev, goal, hidden.expand(3, 4, layers, 8).contiguous())
+        assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(shared, expanded))
 
 
 def test_scratch_memory_gives_the_same_successors_and_scores():

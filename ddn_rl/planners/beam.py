@@ -158,7 +158,8 @@ class BeamPlanner(LatentMPCPlanner):
                 state += goal
             prev = cand_actions.reshape(q, -1)[rows, index]
             cum = cand_cum.reshape(q, -1)[rows, index]
-            hidden = None if next_hidden is None else next_hidden[rows, parent]
+            if next_hidden is not None:  # one parent (the root): its state broadcasts over the children
+                hidden = next_hidden if next_hidden.shape[1] == 1 else next_hidden[rows, parent]
             parents.append(parent)
             actions.append(prev)
             states.append(state)

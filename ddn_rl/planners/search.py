@@ -280,21 +280,33 @@ class LatentSearch:
         if cd.use_goal:
             gates_in.view(*batch, 3 * size).add_(goal @ w_ih[:, 2 * latent :].t())  # [..., 1 or n, 3H], broadcast over the beams
         rows = gates_in.shape[0]
+        # beams that share their parent (all children of one root) share its recurrent state: its
+        # W_hh h is computed once per parent and broadcast over the children
+        shared = hidden is not None and hidden.shape[:-2] != batch
+        if shared and torch.broadcast_shapes(hidden.shape[:-2], batch) != batch:
+            raise ValueError(f"recurrent state of shape {tuple(hidden.shape)} does not broadcast to the beams {tuple(batch)}")
         next_hidden = torch.empty(rows, gru.num_layers, size, device=state.device, dtype=state.dtype)
         for layer in range(gru.num_layers):
-            h = None if hidden is None else hidden[..., layer, :].reshape(-1, size)
             w_hh, b_hh = getattr(gru, f"weight_hh_l{layer}"), getattr(gru, f"bias_hh_l{layer}")
             if layer > 0:
                 gates_in = torch.addmm(ctx.prior_biases[layer], next_hidden[:, layer - 1], getattr(gru, f"weight_ih_l{layer}").t())
             rz = gates_in[:, : 2 * size]
-            if h is None:
+            if hidden is None:
+                h = torch.zeros(rows, size, device=state.device, dtype=state.dtype)
                 h_n = b_hh[2 * size :].expand(rows, size).clone()
+            elif shared:
+                parent = hidden[..., layer, :]
+                gates_h = torch.mm(parent.reshape(-1, size), w_hh.t()).view(*parent.shape[:-1], 3 * size)
+                rz.view(*batch, 2 * size).add_(gates_h[..., : 2 * size])  # b_hh's r, z parts are in gates_in
+                h_n = (gates_h[..., 2 * size :] + b_hh[2 * size :]).expand(*batch, size).contiguous().view(rows, size)
+                h = parent.expand(*batch, size).reshape(rows, size)
             else:
+                h = hidden[..., layer, :].reshape(-1, size)
                 rz.addmm_(h, w_hh[: 2 * size].t())
                 h_n = torch.addmm(b_hh[2 * size :], h, w_hh[2 * size :].t())
             rz.sigmoid_()
             n = h_n.mul_(rz[:, :size]).add_(gates_in[:, 2 * size :]).tanh_()  # tanh(W_in x + b_in + r (W_hn h + b_hn))
-            torch.lerp(n, torch.zeros_like(n) if h is None else h, rz[:, size:], out=next_hidden[:, layer])  # (1 - z) n + z h
+            torch.lerp(n, h, rz[:, size:], out=next_hidden[:, layer])  # (1 - z) n + z h
         log_prior = torch.log_softmax(cd.head(next_hidden[:, -1]), dim=-1).view(*batch, -1)
         return log_prior, next_hidden.view(*batch, gru.num_layers, size)
 
