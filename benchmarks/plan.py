@@ -8,7 +8,8 @@ Measures (medians over repeats, ``torch.set_num_threads`` left at its default):
   on them);
 - plans/s of :class:`~ddn_rl.planners.QueuePlanner` (β = 20T, η = 20, ε = 1e-5) on the same model,
   on fewer queries (it plans one query at a time, so its cost per plan does not depend on the batch),
-  and the speed-up of the beam planner at batch 1024 over it (target: >= 50x);
+  with torch's default threads and with one thread (its small ops are often faster on one), and the
+  speed-up of the beam planner at batch 1024 over the faster of the two (target: >= 50x);
 - the whole CrossTask test split of the default protocol (pdpp split, 105 actions, T = 3), planned in
   one call (target: < 5 s); the windows come from ``ddn_rl.data``'s dataset (stand-in features) or,
   with ``--no-dataset`` or when it cannot be built, their count from the annotations and random features;
@@ -64,6 +65,16 @@ def timed(fn, repeats: int, warmup: int = 1, cpu: list | None = None) -> list[fl
     return times
 
 
+def one_thread(fn):
+    """Call ``fn`` with ``torch.set_num_threads(1)``, restoring the thread count after."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return fn()
+    finally:
+        torch.set_num_threads(threads)
+
+
 def matmul_gflops(rows: int, inner: int, cols: int, repeats: int) -> float:
     a, b = torch.randn(rows, inner), torch.randn(inner, cols)
     seconds = statistics.median(timed(lambda: a @ b, repeats, warmup=2))
@@ -77,19 +88,21 @@ def linear_flops(layers) -> int:
 def flops_per_plan(ddn: DualDynamicsNetwork, horizon: int, beam_width: int, expand_k: int, batch: int) -> dict:
     """Matmul FLOPs per plan of the beam planner as implemented, and of the plain (unfactorised) model calls.
 
-    As implemented (``total``): f twice; per expanded beam P's GRU with only ``W_x x`` of its first input
-    (the previous-action term is a table lookup, the goal term is computed once per query and step)
-    and T's ``W_x x``; per candidate T's layers after the first; per call the two action tables.
-    ``model_equivalent`` counts the same work done with plain ``ddn.propose`` / ``ddn.transition``.
+    As implemented (``total``): f twice; per expanded beam P's GRU input products (``W_x x`` only in
+    the first layer: the previous-action term is a table lookup, the goal term is computed once per
+    query and step) and P's head; ``W_hh h`` once per distinct recurrent state (none at the root,
+    which starts from zeros; once per query at the first expansion, whose beams share the root's);
+    T's ``W_x x`` per expanded beam and T's later layers per candidate; per call the two action tables.
+    ``model_equivalent`` counts the same plans done with plain ``ddn.propose`` / ``ddn.transition``.
     """
     latent = ddn.latent_dim
     encoder = linear_flops(ddn.state_encoder.net.modules())
     gru = ddn.conjugate_dynamics.gru
     size, gates = gru.hidden_size, 3 * gru.hidden_size
     head = linear_flops([ddn.conjugate_dynamics.head])
-    deeper = sum(2 * gates * (size + size) for _ in range(1, gru.num_layers))
-    prior_plain = 2 * gates * (gru.input_size + size) + deeper + head
-    prior_beam = 2 * gates * (latent + size) + deeper + head  # W_x x and W_hh h of layer 0
+    input_plain = 2 * gates * gru.input_size + (gru.num_layers - 1) * 2 * gates * size
+    input_beam = 2 * gates * latent + (gru.num_layers - 1) * 2 * gates * size
+    recurrent = gru.num_layers * 2 * gates * size  # W_hh h of every layer
     prior_goal = 2 * gates * latent  # W_g x_g, per query and step
     net = ddn.forward_dynamics.net
     first = net[0]
@@ -97,13 +110,14 @@ def flops_per_plan(ddn: DualDynamicsNetwork, horizon: int, beam_width: int, expa
     t_candidate = linear_flops(list(net)[1:])  # the layers after the first, per candidate
     t_plain = linear_flops(net.modules())  # the unfactorised T, per candidate
     tables = 2 * (ddn.num_actions + 1) * latent * (first.out_features + gates)  # once per call
-    beams, expanded, candidates = 1, 0, 0
-    for _ in range(horizon):
+    beams, expanded, candidates, distinct_hidden = 1, 0, 0, 0
+    for t in range(horizon):
         expanded += beams
         candidates += beams * expand_k
+        distinct_hidden += 0 if t == 0 else (1 if t == 1 else beams)
         beams = min(beam_width, beams * expand_k)
     f_flops = 2 * encoder
-    p_flops = expanded * prior_beam + horizon * prior_goal
+    p_flops = expanded * (input_beam + head) + distinct_hidden * recurrent + horizon * prior_goal
     t_flops = expanded * t_state + candidates * t_candidate
     return {
         "total": f_flops + p_flops + t_flops + tables / batch,
@@ -111,7 +125,7 @@ def flops_per_plan(ddn: DualDynamicsNetwork, horizon: int, beam_width: int, expa
         "P": p_flops,
         "T": t_flops,
         "action_tables_per_plan": tables / batch,
-        "model_equivalent": f_flops + expanded * prior_plain + candidates * t_plain,
+        "model_equivalent": f_flops + expanded * (input_plain + recurrent + head) + candidates * t_plain,
         "P_calls_per_plan": expanded,
         "T_candidates_per_plan": candidates,
     }
@@ -180,7 +194,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--horizons", type=int, nargs="+", default=[3, 4, 6])
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024])
     parser.add_argument("--queue-queries", type=int, default=16, help="queries the queue form plans per repeat")
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=9)
     parser.add_argument("--no-dataset", action="store_true", help="count the test windows instead of loading them")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's default)")
@@ -227,7 +241,10 @@ def main(argv=None) -> dict:
             td = random_queries(batch, 3200).to(device)
             jobs.append(("beam", batch, partial(planner.plan, td), 4 if batch == 1 else 1))
         queue = QueuePlanner(ddn, horizon)
-        jobs.append(("queue", args.queue_queries, partial(queue.plan, random_queries(args.queue_queries, 3200, seed=2).to(device)), 1))
+        queue_td = random_queries(args.queue_queries, 3200, seed=2).to(device)
+        jobs.append(("queue", args.queue_queries, partial(queue.plan, queue_td), 1))
+        if torch.get_num_threads() > 1:  # its small ops can be faster on one thread: measure that too
+            jobs.append(("queue_one_thread", args.queue_queries, partial(one_thread, partial(queue.plan, queue_td)), 1))
         wall = {i: [] for i in range(len(jobs))}
         cpu = {i: [] for i in range(len(jobs))}
         for _, _, fn, _ in jobs:
@@ -257,25 +274,23 @@ def main(argv=None) -> dict:
                 beam_rows.append(row)
                 print(f"beam  T={horizon} B={n:5d}: {row['plans_per_s']:9.1f} plans/s  {row['achieved_gflops']:6.1f} GFLOP/s  ({row['plans_per_cpu_s']:.1f} plans per CPU s)", flush=True)
             else:
-                row.update(queries=n, seconds_per_plan=med / n)
+                row.update(queries=n, seconds_per_plan=med / n, torch_threads=1 if kind == "queue_one_thread" else torch.get_num_threads())
                 queue_rows.append(row)
-                print(f"queue T={horizon}: {row['plans_per_s']:9.2f} plans/s  ({row['plans_per_cpu_s']:.2f} plans per CPU s)", flush=True)
+                print(f"queue T={horizon} ({row['torch_threads']} thread(s)): {row['plans_per_s']:9.2f} plans/s  ({row['plans_per_cpu_s']:.2f} plans per CPU s)", flush=True)
     result["beam"], result["queue"] = beam_rows, queue_rows
     largest = max(args.batches)
-    result["speedup_over_queue"] = {
-        f"T={q['horizon']}, beam batch {largest}": next(
-            r["plans_per_s"] for r in beam_rows if r["horizon"] == q["horizon"] and r["batch"] == largest
-        )
-        / q["plans_per_s"]
-        for q in queue_rows
-    }
-    result["speedup_over_queue_cpu_time"] = {
-        f"T={q['horizon']}, beam batch {largest}": next(
-            r["plans_per_cpu_s"] for r in beam_rows if r["horizon"] == q["horizon"] and r["batch"] == largest
-        )
-        / q["plans_per_cpu_s"]
-        for q in queue_rows
-    }
+
+    def speedup(key: str) -> dict:
+        # against the queue form's faster thread setting of the same horizon
+        out = {}
+        for horizon in args.horizons:
+            beam = next(r[key] for r in beam_rows if r["horizon"] == horizon and r["batch"] == largest)
+            out[f"T={horizon}, beam batch {largest}"] = beam / max(q[key] for q in queue_rows if q["horizon"] == horizon)
+        return out
+
+    result["speedup_over_queue"] = speedup("plans_per_s")
+    result["speedup_over_queue_cpu_time"] = speedup("plans_per_cpu_s")
+    result["speedup_note"] = "beam plans/s at the largest batch over the queue form's plans/s at its faster thread setting (default threads or one thread), same horizon, same run"
     for key, value in result["speedup_over_queue"].items():
         print(f"speed-up {key}: {value:.1f}x", flush=True)
 

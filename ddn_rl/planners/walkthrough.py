@@ -12,7 +12,7 @@ when nothing else is known about clip ``i``: the **last clip as the goal** (``x_
 in log space, ``log R_ij = logsumexp_a [log N(x_j; T(x_i, g(a)), σ²) + log P(a | x_i)]``, because the
 128-d Gaussian densities underflow float32. The ordering maximises the path's
 ``Σ_k log R_{π_k π_{k+1}}`` — the product of its transition scores — over all orders with the first
-and last clip fixed, exactly, with :func:`ddn_rl.planners.ordering.best_ordering`
+and last clip fixed, exactly, with :func:`ddn_rl.planners.ordering.exact_ordering`
 (``(N-2)!`` orders: N ≤ 9, i.e. T ≤ 8, is the intended range).
 
 Ablations: ``no_p`` (w/o P) uses the uniform ``P(a) = 1/A``; ``no_t`` (w/o T) has no dynamics,
@@ -42,21 +42,13 @@ import math
 import torch
 
 from ddn_rl.envs.latent import all_finite
+from ddn_rl.planners.ordering import exact_ordering
 from ddn_rl.planners.search import LatentSearch, PlanningInputError, positive_int, resolve_mode
 
 __all__ = ["WalkthroughPlanner", "MAX_WALKTHROUGH_CLIPS"]
 
 #: the largest number of clips the exact ordering is meant for (T = 8)
 MAX_WALKTHROUGH_CLIPS = 9
-
-
-def _best_ordering():
-    from ddn_rl.planners import ordering
-
-    solver = getattr(ordering, "best_ordering", None) or getattr(ordering, "exact_ordering", None)
-    if solver is None:
-        raise ImportError("ddn_rl.planners.ordering provides neither best_ordering nor exact_ordering")
-    return solver
 
 
 class WalkthroughPlanner:
@@ -100,7 +92,7 @@ class WalkthroughPlanner:
 
     def order(self, clips: torch.Tensor) -> torch.Tensor:
         """``perm [B, N]`` with ``perm[:, 0] == 0`` and ``perm[:, -1] == N - 1`` maximising ``Σ log R``."""
-        return _best_ordering()(self.scores(clips))
+        return exact_ordering(self.scores(clips))  # the scores are log R: maximise their sum
 
     def _log_scores(self, clips: torch.Tensor) -> torch.Tensor:
         ddn = self.ddn
