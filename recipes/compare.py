@@ -83,14 +83,9 @@ def model_config(cfg: DictConfig, name: str, seed: int, snapshot: Mapping | None
         if name == "random":
             merged["seed"] = int(seed)
         return merged
-    path = CONFIG_DIR / "model" / f"{name}.yaml"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no model config for system {name!r} (listed in the compare config)")
-    base = OmegaConf.to_container(OmegaConf.load(path), resolve=True) or {}
-    if base.pop("name", name) != name:
-        raise ValueError(f"{path}: its name: does not match the file name {name!r}")
-    overrides = as_dict(cfg.model_overrides.get(name, None)) or {}
-    merged = OmegaConf.to_container(OmegaConf.merge(base, overrides), resolve=True)
+    from ddn_rl.evaluation.pipeline import model_config as read_model_config
+
+    merged = read_model_config(name, as_dict(cfg.model_overrides.get(name, None)) or {}, CONFIG_DIR)
     if name == "random":
         merged["seed"] = int(seed)  # a different random stream per seed
     return merged
@@ -112,17 +107,12 @@ def make_datasets(cfg: DictConfig, horizon: int, data_overrides: Mapping | None 
     ``data_overrides`` change storage options only (e.g. ``keep_frames``); :func:`check_same_windows`
     verifies that they leave the windows as they are.
     """
-    from ddn_rl.data.curation import CurationConfig
-    from ddn_rl.data.dataset import CrossTaskPlanning
+    from ddn_rl.evaluation.pipeline import make_splits
 
     node = OmegaConf.merge(cfg.data, data_overrides or {})
-    data_cfg = CurationConfig.from_mapping(node)
     root = node.get("cache_root", None)
     root = hydra.utils.to_absolute_path(root) if root else None
-    return {
-        split: CrossTaskPlanning(split, horizon=horizon, config=data_cfg, root=root, batch_size=int(cfg.batch_size), progress=bool(cfg.progress))
-        for split in ("train", "val", "test")
-    }
+    return make_splits(node, horizon, int(cfg.batch_size), cache_root=root, progress=bool(cfg.progress))
 
 
 def check_same_windows(reference: Mapping, other: Mapping, what: str) -> None:
@@ -181,15 +171,14 @@ def run_one(
     cfg: DictConfig, name: str, horizon: int, seed: int, data: Mapping, run_dir: Path, tables: set[str], snapshot: Mapping | None = None
 ) -> dict:
     """Train ``name`` once and score it for the requested tables; returns the per-run record."""
-    import torch
-
     from ddn_rl.evaluation.evaluate import collect_plans, evaluate_planning, evaluate_walkthrough
     from ddn_rl.systems import build_system
     from ddn_rl.training import train_system
     from ddn_rl.training.checkpoint import load_checkpoint
+    from ddn_rl.utils.recipe import make_device
 
     train, val, test = data["train"], data["val"], data["test"]
-    device = torch.device(cfg.device)
+    device = make_device(cfg.device)
     system = build_system(name, train.obs_dim, train.num_actions, horizon, model_config(cfg, name, seed, snapshot)).to(device)
     plans = "planning" in tables and getattr(system, "supports_planning", True)
     if "planning" in tables and not plans:
@@ -314,6 +303,7 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
     from ddn_rl.evaluation.report import plain, write_results
     from ddn_rl.training.logging import close_logger, log_scalars, log_text, make_logger
     from ddn_rl.utils.io import atomic_write_text
+    from ddn_rl.utils.recipe import make_device
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -327,6 +317,7 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
         raise ValueError("planning_systems and walkthrough_systems are both empty: nothing to compare")
     if not horizons or not seeds:
         raise ValueError("horizons and seeds must each list at least one value")
+    make_device(cfg.device)  # fails early on a bad device
     snapshot = model_configs(cfg, systems)  # fails early on a missing config
     logger = make_logger(cfg.logger, run_dir, "compare", config={**as_dict(cfg), "model_configs": snapshot})
     records: list[dict] = []
@@ -422,7 +413,9 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
-    run_comparison(cfg, Path(HydraConfig.get().runtime.output_dir))
+    from ddn_rl.utils.recipe import run_or_exit
+
+    run_or_exit(lambda c: run_comparison(c, Path(HydraConfig.get().runtime.output_dir)), cfg, log)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,6 @@ from __future__ import annotations
 import glob
 import logging
 import os
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -110,12 +109,11 @@ def plot_accuracy_by_step(acc, path: Path) -> Path:
 
 
 def run(cfg: DictConfig) -> Path:
-    import torch
-
     from ddn_rl.evaluation.evaluate import collect_plans, evaluate_planning, evaluate_walkthrough
     from ddn_rl.evaluation.report import metrics_table, plain, write_predictions, write_results
     from ddn_rl.training.checkpoint import dataset_digest, load_checkpoint, load_system
     from ddn_rl.training.logging import close_logger, log_artifact, log_scalars, make_logger
+    from ddn_rl.utils.recipe import make_device
 
     if cfg.split not in ("test", "val"):
         raise ValueError(f"split: {cfg.split!r} is not one of ['test', 'val']")
@@ -124,7 +122,7 @@ def run(cfg: DictConfig) -> Path:
             raise ValueError(f"{key}: must be >= 1, got {cfg[key]}")
     if not 0.0 < float(cfg.confidence) < 1.0:
         raise ValueError(f"confidence: must be in (0, 1), got {cfg.confidence}")
-    device = torch.device("cuda" if cfg.device == "auto" and torch.cuda.is_available() else ("cpu" if cfg.device == "auto" else cfg.device))
+    device = make_device(cfg.device)
     run_dir = Path(os.getcwd())
     checkpoint = find_checkpoint(cfg.checkpoint)
     payload = load_checkpoint(checkpoint)
@@ -205,14 +203,9 @@ def run(cfg: DictConfig) -> Path:
 
 @hydra.main(config_path="../configs", config_name="evaluate", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    from ddn_rl.training.checkpoint import CheckpointError
+    from ddn_rl.utils.recipe import run_or_exit
 
-    try:
-        run(cfg)
-    except (ValueError, FileNotFoundError, CheckpointError) as err:
-        log.error("%s", err)
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(2)
+    run_or_exit(run, cfg, log)
 
 
 if __name__ == "__main__":

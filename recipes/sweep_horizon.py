@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import logging
 import os
-import sys
 import warnings
 from pathlib import Path
 
@@ -29,13 +28,12 @@ METRICS = ("success_rate", "mean_accuracy", "miou")
 
 
 def run(cfg: DictConfig) -> Path:
-    import torch
-
     from ddn_rl.evaluation.pipeline import make_splits, model_config, train_and_evaluate
     from ddn_rl.evaluation.plots import plot_metric_vs_horizon
     from ddn_rl.evaluation.report import metrics_table, write_results
     from ddn_rl.training.logging import close_logger, log_scalars, make_logger
     from ddn_rl.utils.io import atomic_write_text
+    from ddn_rl.utils.recipe import make_device
 
     horizons = [int(h) for h in cfg.horizons]
     if not horizons or min(horizons) < 1:
@@ -43,7 +41,7 @@ def run(cfg: DictConfig) -> Path:
     systems = list(cfg.systems)
     if not systems:
         raise ValueError("systems: empty")
-    device = "cuda" if cfg.device == "auto" and torch.cuda.is_available() else ("cpu" if cfg.device == "auto" else cfg.device)
+    device = make_device(cfg.device)
     run_dir = Path(os.getcwd())
     root = cfg.data.get("cache_root")
     root = hydra.utils.to_absolute_path(root) if root else None
@@ -88,14 +86,9 @@ def run(cfg: DictConfig) -> Path:
 
 @hydra.main(config_path="../configs", config_name="sweep_horizon", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    from ddn_rl.training.checkpoint import CheckpointError
+    from ddn_rl.utils.recipe import run_or_exit
 
-    try:
-        run(cfg)
-    except (ValueError, FileNotFoundError, CheckpointError) as err:
-        log.error("%s", err)
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(2)
+    run_or_exit(run, cfg, log)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import logging
 import os
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -31,25 +30,6 @@ from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
 warnings.filterwarnings("ignore", message=".*inherits from WeightUpdaterBase is deprecated.*", category=DeprecationWarning)
 log = logging.getLogger("train")
-
-
-def make_device(name: str):
-    """``auto`` -> CUDA when available, else CPU; anything else is forced (and checked)."""
-    import torch
-
-    from ddn_rl.training.distributed import local_device
-
-    if name in (None, "", "auto"):
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    try:
-        device = torch.device(name)
-    except (RuntimeError, TypeError):
-        raise ValueError(f"device: {name!r} is not a device (auto, cpu, cuda, cuda:<i>)") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device: {name!r} was asked for but CUDA is not available (use device=auto or cpu)")
-    if device.type not in ("cpu", "cuda"):
-        raise ValueError(f"device: {name!r} is not supported (auto, cpu, cuda, cuda:<i>)")
-    return local_device(device)
 
 
 def set_threads(threads) -> None:
@@ -118,6 +98,7 @@ def run(cfg: DictConfig) -> Path | None:
     from ddn_rl.training.logging import close_logger, log_text, make_logger
     from ddn_rl.training.seeding import seed_everything
     from ddn_rl.utils.io import atomic_write_json
+    from ddn_rl.utils.recipe import make_device
 
     t_start = time.perf_counter()
     run_dir = Path(os.getcwd())  # hydra.job.chdir: the run directory
@@ -181,15 +162,9 @@ def run(cfg: DictConfig) -> Path | None:
 
 @hydra.main(config_path="../configs", config_name="train", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    from ddn_rl.training.checkpoint import CheckpointError
-    from ddn_rl.training.logging import LoggerSetupError
+    from ddn_rl.utils.recipe import run_or_exit
 
-    try:
-        run(cfg)
-    except (ValueError, FileNotFoundError, CheckpointError, LoggerSetupError) as err:
-        log.error("%s", err)
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(2)
+    run_or_exit(run, cfg, log)
 
 
 if __name__ == "__main__":

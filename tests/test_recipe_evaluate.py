@@ -57,6 +57,8 @@ def test_evaluate_bad_inputs_are_clear(trained, tmp_path):
     assert not (tmp_path / "b" / "results.json").exists()
     proc = run("evaluate.py", f"checkpoint={garbage}", "split=train", "logger=none", f"hydra.run.dir={tmp_path / 'c'}")
     assert proc.returncode == 2 and "split" in proc.stderr
+    proc = run("evaluate.py", f"checkpoint={garbage}", "device=tpu", "logger=none", f"hydra.run.dir={tmp_path / 'd'}")
+    assert proc.returncode == 2 and "device: 'tpu'" in proc.stderr
 
 
 def test_sweep_horizon_plots_each_system_and_horizon(trained):
