@@ -129,12 +129,6 @@ def check_same_windows(reference: Mapping, other: Mapping, what: str) -> None:
                 raise ValueError(f"{what}: the {split} windows differ in {key!r}; data_overrides may only change storage options")
 
 
-def frame_keys(dataset) -> tuple[str, ...]:
-    """Extra query keys the planners may use (the start's frames, when the data keeps them)."""
-    first = next(iter(dataset.iter_windows(1)))
-    return ("observation_frames",) if "observation_frames" in first.keys() else ()
-
-
 class WalkthroughSelection:
     """Model selection for walkthrough-only systems: ``on_epoch_end`` hook of ``train_system``.
 
@@ -222,7 +216,7 @@ def run_one(
     t1 = time.perf_counter()
     eval_kwargs = dict(confidence=float(cfg.confidence), n_resamples=int(cfg.n_resamples), seed=int(cfg.eval_seed))
     if plans:
-        outcome = collect_plans(system, test, batch_size=int(cfg.eval_batch_size), device=device, extra_keys=frame_keys(test))
+        outcome = collect_plans(system, test, batch_size=int(cfg.eval_batch_size), device=device)  # with the start's frames when kept
         record["planning"] = evaluate_planning(outcome, **eval_kwargs)
     if "walkthrough" in tables:
         record["walkthrough"] = evaluate_walkthrough(system, test, batch_size=int(cfg.eval_batch_size), device=device, **eval_kwargs)

@@ -230,3 +230,34 @@ def test_resume_is_exact_on_the_curated_dataset_and_its_window_sampler(tmp_path,
     run(tmp_path / "b", 1)
     resumed, _ = run(tmp_path / "c", 3, resume=tmp_path / "b" / "checkpoints" / "last.pt", init_seed=9)
     assert same_weights(straight, resumed)
+
+
+def test_validation_queries_carry_the_start_frames_like_evaluation():
+    # a system that plans from the start's frames must see them in training-time validation too
+    from tensordict import TensorDict
+
+    from ddn_rl.evaluation.evaluate import collect_plans
+    from ddn_rl.training.loop import evaluate_windows
+
+    class Windows:
+        def iter_windows(self, batch_size, shard=None):
+            yield TensorDict(
+                {"observation": torch.zeros(4, 2, 3), "goal_observation": torch.zeros(4, 2, 3),
+                 "observation_frames": torch.ones(4, 2, 5, 3), "action": torch.zeros(4, 2, dtype=torch.long),
+                 "window": torch.arange(4)[:, None].expand(4, 2), "task": torch.zeros(4, 2, dtype=torch.long)},
+                [4, 2],
+            )
+
+    class FramesPlanner(torch.nn.Module):
+        trainable, horizon, device = False, 2, torch.device("cpu")
+        seen = []
+
+        def plan(self, td):
+            self.seen.append(tuple(td["observation_frames"].shape))
+            td["plan"] = torch.zeros(td.shape[0], 2, dtype=torch.long)
+            return td
+
+    system = FramesPlanner()
+    evaluate_windows(system, Windows(), with_loss=False)
+    collect_plans(system, Windows())
+    assert system.seen == [(4, 5, 3), (4, 5, 3)]

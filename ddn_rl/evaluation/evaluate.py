@@ -31,8 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from tensordict import TensorDict
 
+from ddn_rl.data.queries import planning_query
 from ddn_rl.metrics.bootstrap import bootstrap_interval
 from ddn_rl.metrics.planning import PER_SAMPLE_METRIC_KEYS, accuracy_by_step, per_sample_metrics, planning_metrics
 from ddn_rl.metrics.walkthrough import hamming_distance, pairwise_accuracy, walkthrough_metrics
@@ -48,23 +48,6 @@ class PlanningOutcome:
     pred: np.ndarray  # [N, T]
 
 
-#: per-window inputs passed on to ``plan`` when the data have them (the start's frames, for UAAA)
-OPTIONAL_QUERY_KEYS = ("observation_frames",)
-
-
-def _query(batch, extra_keys=()) -> TensorDict:
-    td = TensorDict(
-        {"observation": batch["observation"][:, 0], "goal_observation": batch["goal_observation"][:, 0]},
-        batch_size=[batch.shape[0]],
-    )
-    for key in OPTIONAL_QUERY_KEYS:
-        if key in batch.keys() and key not in extra_keys:
-            td[key] = batch[key][:, 0]
-    for key in extra_keys:  # used by tests (oracles) and by systems that need more than start and goal
-        td[key] = batch["action"] if key == "_gt" else batch[key][:, 0]
-    return td
-
-
 @torch.no_grad()
 def collect_plans(system, dataset, batch_size: int = 1024, device=None, extra_keys=()) -> PlanningOutcome:
     """Plan every window of ``dataset`` once and return ground truth and plans."""
@@ -74,7 +57,7 @@ def collect_plans(system, dataset, batch_size: int = 1024, device=None, extra_ke
         system.eval()
     try:
         for batch in dataset.iter_windows(batch_size):
-            td = _query(batch, extra_keys)
+            td = planning_query(batch, extra_keys)
             if device is not None:
                 td = td.to(device)
             plan = system.plan(td)["plan"].to("cpu")

@@ -50,8 +50,8 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 import torch
-from tensordict import TensorDict
 
+from ddn_rl.data.queries import planning_query
 from ddn_rl.training import distributed as ddist
 from ddn_rl.training.checkpoint import (
     CheckpointError,
@@ -186,14 +186,6 @@ def make_scheduler(optimizer: torch.optim.Optimizer, cfg: Mapping[str, Any]):
     )
 
 
-def _plan_inputs(batch) -> TensorDict:
-    return TensorDict(
-        {"observation": batch["observation"][:, 0], "goal_observation": batch["goal_observation"][:, 0]},
-        batch_size=batch.shape[:1],
-        device=batch.device,
-    )
-
-
 def evaluate_windows(system, data, batch_size: int = 256, with_loss: bool = True) -> dict[str, Any]:
     """Plan every window of ``data`` with ``system.plan`` and score it; add the mean loss entries.
 
@@ -222,7 +214,7 @@ def evaluate_windows(system, data, batch_size: int = 256, with_loss: bool = True
                 if with_loss and system.trainable:
                     for key, value in system.loss(batch).items():
                         sums[key] = sums.get(key, 0.0) + value.detach().double().cpu() * b
-                out = system.plan(_plan_inputs(batch))
+                out = system.plan(planning_query(batch))
                 preds.append(out["plan"].cpu())
                 gts.append(batch["action"].cpu())
                 count += b
