@@ -4,7 +4,7 @@ For each horizon in ``horizons`` and each seed in ``seeds``, every system in ``p
 ``walkthrough_systems`` is built from ``configs/model/<name>.yaml`` (+ ``model_overrides.<name>``),
 fitted and trained by :func:`ddn_rl.training.train_system` on the training split (model selection on
 the validation split: by success rate for systems that plan, by walkthrough pairwise accuracy for the
-walkthrough-only ones, :class:`WalkthroughSelection`), and scored on the test split:
+walkthrough-only ones), and scored on the test split:
 
 - Table 1: every test window planned with ``system.plan`` (:func:`ddn_rl.evaluation.evaluate.collect_plans`),
   SR / mAcc / mIoU (:mod:`ddn_rl.metrics.planning`);
@@ -129,38 +129,6 @@ def check_same_windows(reference: Mapping, other: Mapping, what: str) -> None:
                 raise ValueError(f"{what}: the {split} windows differ in {key!r}; data_overrides may only change storage options")
 
 
-class WalkthroughSelection:
-    """Model selection for walkthrough-only systems: ``on_epoch_end`` hook of ``train_system``.
-
-    ``train_system`` validates by planning, which these systems cannot do; this orders the validation
-    windows (:func:`~ddn_rl.evaluation.evaluate.evaluate_walkthrough`) on the same schedule
-    (``optim.val_every`` and the last epoch) and keeps the weights with the best pairwise accuracy (ties:
-    lower Hamming distance), as the planning systems keep their best validation success rate.
-    """
-
-    def __init__(self, system, val, optim: Mapping, batch_size: int, seed: int):
-        from ddn_rl.training.loop import resolve_optim
-
-        resolved = resolve_optim(optim)
-        self.system, self.val, self.batch_size, self.seed = system, val, batch_size, seed
-        self.every, self.epochs = resolved["val_every"], resolved["epochs"]
-        self.best_state, self.best_epoch, self.best_metrics, self.best_score = None, None, {}, None
-
-    def __call__(self, epoch: int, record: dict) -> None:
-        import copy
-
-        from ddn_rl.evaluation.evaluate import evaluate_walkthrough
-
-        if self.val is None or ((epoch + 1) % self.every and epoch + 1 != self.epochs):
-            return
-        metrics = evaluate_walkthrough(self.system, self.val, batch_size=self.batch_size, seed=self.seed, n_resamples=10)["metrics"]
-        record.update({f"val/{k}": v for k, v in metrics.items()})
-        score = (metrics["pairwise_accuracy"], -metrics["hamming_distance"])
-        if self.best_score is None or score > self.best_score:
-            self.best_score, self.best_epoch, self.best_metrics = score, epoch + 1, dict(metrics)
-            self.best_state = copy.deepcopy(self.system.state_dict())
-
-
 def run_one(
     cfg: DictConfig, name: str, horizon: int, seed: int, data: Mapping, run_dir: Path, tables: set[str], snapshot: Mapping | None = None
 ) -> dict:
@@ -181,26 +149,11 @@ def run_one(
         raise ValueError(f"walkthrough_systems: {name!r} does not order walkthrough clips")
     out_dir = run_dir / "runs" / f"T{horizon}" / f"seed{seed}" / name
     optim = optim_config(cfg, name)
-    walkthrough_only = not getattr(system, "supports_planning", True)
-    selector = WalkthroughSelection(system, val, optim, int(cfg.eval_batch_size), int(cfg.eval_seed)) if walkthrough_only else None
     t0 = time.perf_counter()
-    result = train_system(
-        system,
-        train,
-        None if walkthrough_only else val,  # train_system selects on planning metrics; see WalkthroughSelection
-        optim,
-        out_dir,
-        logger=None,
-        seed=int(seed),
-        progress=bool(cfg.progress),
-        on_epoch_end=selector,
-    )
+    # model selection on validation planning, or on validation ordering for walkthrough-only systems
+    result = train_system(system, train, val, optim, out_dir, logger=None, seed=int(seed), progress=bool(cfg.progress))
     train_s = time.perf_counter() - t0
-    best_epoch = result.best_epoch
-    if selector is not None and selector.best_state is not None:
-        system.load_state_dict(selector.best_state)
-        best_epoch = selector.best_epoch
-    elif system.trainable and result.best_checkpoint is not None and result.best_checkpoint.is_file():
+    if system.trainable and result.best_checkpoint is not None and result.best_checkpoint.is_file():
         system.load_state_dict(load_checkpoint(result.best_checkpoint, map_location=device)["model"])
     if hasattr(system, "reset"):
         system.reset()  # seeded systems start their stream again for the test split
@@ -209,9 +162,9 @@ def run_one(
         "horizon": horizon,
         "seed": seed,
         "train_s": train_s,
-        "best_epoch": best_epoch,
+        "best_epoch": result.best_epoch,
         "epochs_run": len(result.history),
-        "val_metrics": selector.best_metrics if selector is not None else result.val_metrics,
+        "val_metrics": result.val_metrics,
     }
     t1 = time.perf_counter()
     eval_kwargs = dict(confidence=float(cfg.confidence), n_resamples=int(cfg.n_resamples), seed=int(cfg.eval_seed))

@@ -149,10 +149,13 @@ def run(cfg: DictConfig) -> Path | None:
             "timing_s": {"data": data_s, "train": train_s, "total": time.perf_counter() - t_start},
         }
         path = atomic_write_json(run_dir / "results.json", results)  # last: its presence means "complete"
-        m = result.val_metrics
+        m, nan = result.val_metrics, float("nan")
+        if getattr(system, "supports_planning", True):
+            scores = f"SR {m.get('success_rate', nan):.4f}  mAcc {m.get('mean_accuracy', nan):.4f}  mIoU {m.get('miou', nan):.4f}"
+        else:  # walkthrough-only: validated by ordering shuffled clips
+            scores = f"walkthrough Hamming {m.get('hamming_distance', nan):.4f}  pairwise acc {m.get('pairwise_accuracy', nan):.4f}"
         print(f"{system.system_name} T={cfg.horizon} ({train.feature_source} features), validation "
-              f"(epoch {result.best_epoch}): SR {m.get('success_rate', float('nan')):.4f}  "
-              f"mAcc {m.get('mean_accuracy', float('nan')):.4f}  mIoU {m.get('miou', float('nan')):.4f}")
+              f"(epoch {result.best_epoch}): {scores}")
         print(f"checkpoint: {checkpoint}")
         print(f"results: {path}")
         return path

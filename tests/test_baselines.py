@@ -378,3 +378,19 @@ def test_causal_infogan_players_only_get_their_own_gradients():
     out["loss_discriminator"].backward()
     assert all(p.grad is None for p in m.generator.parameters())
     assert all(p.grad is not None for p in m.discriminator.parameters())
+
+
+@pytest.mark.parametrize("name", ("visual_ordering", "causal_infogan"))
+def test_walkthrough_only_systems_train_with_ordering_validation(name, tmp_path):
+    # train_system validates them by ordering shuffled validation clips and selects on that
+    from ddn_rl.training import train_system
+    from ddn_rl.training.synthetic import SyntheticWindows
+
+    train = SyntheticWindows(num_windows=32, horizon=3, obs_dim=12, num_actions=6, batch_size=16)
+    val = SyntheticWindows(num_windows=16, horizon=3, obs_dim=12, num_actions=6, split="val")
+    system = build_system(name, 12, 6, 3, SMALL[name])
+    result = train_system(system, train, val, {"epochs": 2, "lr": 1e-3}, tmp_path, progress=False)
+    assert result.best_checkpoint.is_file() and result.best_epoch in (1, 2)
+    assert 0.0 <= result.val_metrics["pairwise_accuracy"] <= 1.0 and "hamming_distance" in result.val_metrics
+    assert all("val/pairwise_accuracy" in record for record in result.history)
+    assert "success_rate" in result.val_metrics  # the walkthrough exact-order rate, not a planning one

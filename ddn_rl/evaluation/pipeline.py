@@ -82,8 +82,7 @@ def train_and_evaluate(
         record["checkpoint"] = str(checkpoint)
     else:
         system = build_system(name, train.obs_dim, train.num_actions, horizon, dict(model_cfg)).to(device)
-        result = train_system(system, train, val if getattr(system, "supports_planning", True) else None, dict(optim_cfg),
-                              run_dir, logger=logger, seed=int(seed), progress=progress)
+        result = train_system(system, train, val, dict(optim_cfg), run_dir, logger=logger, seed=int(seed), progress=progress)
         if system.trainable and result.best_checkpoint is not None and result.best_checkpoint.is_file():
             system.load_state_dict(load_checkpoint(result.best_checkpoint, map_location=device)["model"])
         record.update(best_epoch=result.best_epoch, epochs_run=len(result.history), val_metrics=result.val_metrics,

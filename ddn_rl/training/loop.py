@@ -12,11 +12,14 @@ first; a ``trainable`` system is then optimised on the sum of the ``loss_*`` ent
 - **optimiser**: Adam (lr 1e-4) or AdamW; optional gradient-norm clipping (``optim.grad_clip``).
 - **validation** every ``optim.val_every`` epochs and after the last one: the validation loss, then
   every validation window planned with ``system.plan`` and scored with
-  :func:`ddn_rl.metrics.planning_metrics`. Under DDP the windows are split across ranks and gathered.
+  :func:`ddn_rl.metrics.planning_metrics` (systems that only order walkthrough clips: the shuffled
+  clips of every window ordered with ``system.order``, :func:`ddn_rl.metrics.walkthrough_metrics`).
+  Under DDP the windows are split across ranks and gathered.
 - **scheduler**: ReduceLROnPlateau (factor 0.5, patience 5) stepped on the validation loss at each
   validation (patience counts validations); on the training loss when there is no validation split.
 - **model selection**: the best validation by ``optim.selection`` (default success rate, ties broken
-  by mean accuracy; a leading ``-`` means lower is better, e.g. ``-loss``) is saved as ``best.pt``;
+  by mean accuracy, or for walkthrough-only systems pairwise accuracy, then lower Hamming distance;
+  a leading ``-`` means lower is better, e.g. ``-loss``) is saved as ``best.pt``;
   ``last.pt`` after every epoch. Optional early stopping after ``optim.early_stopping`` validations
   without improvement.
 - **resume**: ``resume=<checkpoint>`` restores weights, optimiser, scheduler, RNG states (Python,
@@ -79,9 +82,11 @@ OPTIM_DEFAULTS: dict[str, Any] = {
     "early_stopping": None,
     "val_every": 1,
     "val_batch_size": 256,
-    "selection": ["success_rate", "mean_accuracy"],
+    "selection": ["success_rate", "mean_accuracy"],  # systems that cannot plan: WALKTHROUGH_SELECTION
     "find_unused_parameters": False,
 }
+#: model selection for systems that only order walkthrough clips, when ``optim.selection`` is the default
+WALKTHROUGH_SELECTION = ["pairwise_accuracy", "-hamming_distance"]
 OPTIMIZERS = ("adam", "adamw")
 SCHEDULERS = ("plateau", "none")
 
@@ -186,15 +191,24 @@ def make_scheduler(optimizer: torch.optim.Optimizer, cfg: Mapping[str, Any]):
     )
 
 
-def evaluate_windows(system, data, batch_size: int = 256, with_loss: bool = True) -> dict[str, Any]:
+def evaluate_windows(system, data, batch_size: int = 256, with_loss: bool = True, seed: int = 0) -> dict[str, Any]:
     """Plan every window of ``data`` with ``system.plan`` and score it; add the mean loss entries.
 
     Returns the :func:`~ddn_rl.metrics.planning_metrics` keys, ``windows``, and for trainable
     systems ``loss`` (the sum of the mean ``loss_*`` entries) and every loss entry and diagnostic
     averaged over windows. Under DDP the windows are split across ranks and the results gathered.
+    A system that cannot plan (``supports_planning = False``: it only orders walkthrough clips) is
+    scored on ordering instead: each window's middle clips are shuffled (seeded by ``seed``, so
+    every validation sees the same shuffles) and the
+    :func:`~ddn_rl.metrics.walkthrough_metrics` of ``system.order`` are returned.
     """
-    from ddn_rl.metrics import planning_metrics
+    from ddn_rl.metrics import planning_metrics, walkthrough_metrics
 
+    plans = getattr(system, "supports_planning", True)
+    if not plans:
+        from ddn_rl.evaluation.evaluate import shuffle_middle, walkthrough_clips
+
+        shuffles = torch.Generator().manual_seed(seed)
     ctx = ddist.current_context()
     device = system.device
     preds, gts = [], []
@@ -214,9 +228,15 @@ def evaluate_windows(system, data, batch_size: int = 256, with_loss: bool = True
                 if with_loss and system.trainable:
                     for key, value in system.loss(batch).items():
                         sums[key] = sums.get(key, 0.0) + value.detach().double().cpu() * b
-                out = system.plan(planning_query(batch))
-                preds.append(out["plan"].cpu())
-                gts.append(batch["action"].cpu())
+                if plans:
+                    preds.append(system.plan(planning_query(batch))["plan"].cpu())
+                    gts.append(batch["action"].cpu())
+                else:  # the clip each position gets, as an index into the true order
+                    clips = walkthrough_clips(batch).cpu()
+                    sigma = shuffle_middle(clips.shape[0], clips.shape[1], shuffles)
+                    perm = system.order(torch.take_along_dim(clips, sigma[..., None], dim=1).to(device)).cpu().long()
+                    preds.append(torch.take_along_dim(sigma, perm, dim=1))
+                    gts.append(torch.arange(clips.shape[1]).expand(clips.shape[0], -1))
                 count += b
     finally:
         system.train(was_training)
@@ -226,7 +246,7 @@ def evaluate_windows(system, data, batch_size: int = 256, with_loss: bool = True
     pred = torch.cat([p[0] for p in parts if p[0] is not None])
     gt = torch.cat([p[1] for p in parts if p[1] is not None])
     total = sum(p[3] for p in parts)
-    metrics: dict[str, Any] = dict(planning_metrics(pred, gt))
+    metrics: dict[str, Any] = dict(planning_metrics(pred, gt) if plans else walkthrough_metrics(pred.numpy(), gt.numpy()))
     metrics["windows"] = int(total)
     if sums:
         merged: dict[str, torch.Tensor] = {}
@@ -246,7 +266,8 @@ def _score(metrics: Mapping[str, Any], selection: list[str]) -> tuple[float, ...
         if name not in metrics:
             raise ValueError(f"optim.selection: {name!r} is not a validation metric; available: {sorted(metrics)}")
         value = float(metrics[name])
-        out.append(-value if key.startswith("-") else value)
+        value = -value if key.startswith("-") else value
+        out.append(-math.inf if math.isnan(value) else value)  # undefined (e.g. pairwise accuracy of N < 4 clips): worst
     return tuple(out)
 
 
@@ -324,6 +345,8 @@ def train_system(
         on_epoch_end: called as ``on_epoch_end(epoch, record)`` after each epoch's checkpoint.
     """
     cfg = resolve_optim(optim)
+    if not getattr(system, "supports_planning", True) and cfg["selection"] == OPTIM_DEFAULTS["selection"]:
+        cfg["selection"] = list(WALKTHROUGH_SELECTION)
     ctx = ddist.current_context()
     run_dir = Path(run_dir)
     ckpt_dir = run_dir / "checkpoints"
