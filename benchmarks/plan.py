@@ -46,6 +46,7 @@ from tensordict import TensorDict
 
 from ddn_rl.modules import DDNConfig, DualDynamicsNetwork
 from ddn_rl.planners import BeamPlanner, QueuePlanner
+from ddn_rl.planners.beam import CPU_CHUNK_SIZE, CUDA_CHUNK_SIZE
 from ddn_rl.utils.io import atomic_write_json
 
 RESULTS = Path(__file__).resolve().parent / "results" / "plan.json"
@@ -221,7 +222,7 @@ def main(argv=None) -> dict:
             "load_average_before": load_before,
         },
         "model": {"obs_dim": 3200, "num_actions": 105, "config": "DDNConfig() defaults", "weights": "random"},
-        "planner": {"beam_width": beam_width, "expand_k": expand_k, "beam_chunk_size": BeamPlanner(ddn, 1).chunk_size, "beam_workers": "torch.get_num_threads()", "queue": "beta = 20T, eta = 20, eps = 1e-5"},
+        "planner": {"beam_width": beam_width, "expand_k": expand_k, "beam_chunk_size": CPU_CHUNK_SIZE if device.type == "cpu" else CUDA_CHUNK_SIZE, "beam_workers": "torch.get_num_threads()", "queue": "beta = 20T, eta = 20, eps = 1e-5"},
         "flop_count": "matmul FLOPs of f, P and T per plan from the layer shapes, 2 per multiply-add, elementwise ops not counted; achieved_gflops counts the work as implemented (factorised first layers), model_equivalent_gflops the same plans done with plain module calls",
         "statistic": f"median of {args.repeats} repeats (batch 1: {4 * args.repeats}) after one warm-up; beam and queue repeats interleaved",
         "timing": "wall clock (perf_counter); cpu_s is the process CPU time (all threads), a check on contention from other processes",

@@ -41,9 +41,14 @@ from concurrent.futures import ThreadPoolExecutor
 import torch
 
 from ddn_rl.planners.base import LatentMPCPlanner
-from ddn_rl.planners.search import SearchStart, positive_int
+from ddn_rl.planners.search import PlanningInputError, SearchStart, positive_int
 
-__all__ = ["BeamPlanner"]
+__all__ = ["BeamPlanner", "CPU_CHUNK_SIZE", "CUDA_CHUNK_SIZE"]
+
+#: queries per block on CPU: 16-64 measured alike on a 2-core Xeon (benchmarks/plan.py), 32 best
+CPU_CHUNK_SIZE = 32
+#: queries per block on CUDA (about 200 MB of candidate states per block at η = k = 20, L = 128)
+CUDA_CHUNK_SIZE = 1024
 
 
 class BeamPlanner(LatentMPCPlanner):
@@ -58,7 +63,9 @@ class BeamPlanner(LatentMPCPlanner):
         expansion: ``"topk"`` (P's most likely actions) or ``"sample"`` (drawn from P, no repeats).
         mode: ``"ddn"``, ``"no_t"`` or ``"no_p"`` (default: what the model has), see
             :mod:`ddn_rl.planners.search`.
-        chunk_size: queries searched together; ``None``: all at once.
+        chunk_size: queries searched together; ``None``: all at once; ``"auto"`` (default):
+            :data:`CPU_CHUNK_SIZE` on CPU (measured best here, in cache), :data:`CUDA_CHUNK_SIZE`
+            on CUDA (enough work per kernel; not measured: no GPU was available).
         workers: CPU threads that search blocks of queries side by side, each with one intra-op
             thread (default: ``torch.get_num_threads()``; 1 = one block after the other, with
             torch's intra-op threads). Not used on CUDA.
@@ -74,17 +81,25 @@ class BeamPlanner(LatentMPCPlanner):
         prior_weight: float = 0.0,
         expansion: str = "topk",
         mode: str | None = None,
-        chunk_size: int | None = 32,
+        chunk_size: int | str | None = "auto",
         workers: int | None = None,
         action_key="action",
     ):
         super().__init__(ddn, horizon, beam_width, expand_k, prior_weight, expansion, mode, action_key)
-        self.chunk_size = None if chunk_size is None else positive_int("chunk_size", chunk_size)
+        if chunk_size is not None and chunk_size != "auto":
+            try:
+                chunk_size = positive_int("chunk_size", chunk_size)
+            except PlanningInputError:
+                raise PlanningInputError(f'chunk_size must be an integer >= 1, "auto" or None, got {chunk_size!r}') from None
+        self.chunk_size = chunk_size
         self.workers = None if workers is None else positive_int("workers", workers)
 
     def _search(self, start: SearchStart, horizon: int) -> dict:
         n = start.state.shape[0]
-        step = max(n, 1) if self.chunk_size is None else self.chunk_size
+        step = self.chunk_size
+        if step == "auto":
+            step = CUDA_CHUNK_SIZE if start.state.device.type == "cuda" else CPU_CHUNK_SIZE
+        step = max(n, 1) if step is None else step
         ctx = self.search.context()
         blocks = [
             SearchStart(
