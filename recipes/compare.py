@@ -360,7 +360,7 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
-    from ddn_rl.utils.recipe import run_or_exit
+    from _cli import run_or_exit  # recipes/_cli.py, next to this script
 
     run_or_exit(lambda c: run_comparison(c, Path(HydraConfig.get().runtime.output_dir)), cfg, log)
 

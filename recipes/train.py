@@ -165,7 +165,7 @@ def run(cfg: DictConfig) -> Path | None:
 
 @hydra.main(config_path="../configs", config_name="train", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    from ddn_rl.utils.recipe import run_or_exit
+    from _cli import run_or_exit  # recipes/_cli.py, next to this script
 
     run_or_exit(run, cfg, log)
 

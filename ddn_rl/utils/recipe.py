@@ -1,4 +1,4 @@
-"""What every recipe does the same way: pick the device, and turn bad input into one clear error line.
+"""The device a recipe runs on: ``auto``, or a checked ``cpu`` / ``cuda`` / ``cuda:<i>``.
 
 Examples:
     >>> make_device("cpu")
@@ -11,10 +11,7 @@ Examples:
 
 from __future__ import annotations
 
-import logging
-import sys
-
-__all__ = ["make_device", "run_or_exit"]
+__all__ = ["make_device"]
 
 
 def make_device(name):
@@ -37,16 +34,3 @@ def make_device(name):
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device: {name!r} was asked for but CUDA is not available (use device=auto or cpu)")
     return local_device(device)
-
-
-def run_or_exit(run, cfg, logger: logging.Logger):
-    """``run(cfg)``; bad input (a ``ValueError``, a missing file, a logger that cannot start) is
-    reported as one line on stderr and exit status 2 instead of a traceback."""
-    from ddn_rl.training.logging import LoggerSetupError
-
-    try:
-        return run(cfg)
-    except (ValueError, FileNotFoundError, LoggerSetupError) as err:
-        logger.error("%s", err)
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(2)
