@@ -284,7 +284,7 @@ class LatentSearch:
         # W_hh h is computed once per parent and broadcast over the children
         shared = hidden is not None and hidden.shape[:-2] != batch
         if shared and torch.broadcast_shapes(hidden.shape[:-2], batch) != batch:
-            raise ValueError(f"recurrent state of shape {tuple(hidden.shape)} does not broadcast to the beams {tuple(batch)}")
+            raise PlanningInputError(f"recurrent state of shape {tuple(hidden.shape)} does not broadcast to the beams {tuple(batch)}")
         next_hidden = torch.empty(rows, gru.num_layers, size, device=state.device, dtype=state.dtype)
         for layer in range(gru.num_layers):
             w_hh, b_hh = getattr(gru, f"weight_hh_l{layer}"), getattr(gru, f"bias_hh_l{layer}")
@@ -327,6 +327,28 @@ class LatentSearch:
         actions = keys.topk(k, dim=-1, sorted=False).indices  # their order does not matter
         return actions, log_prior.gather(-1, actions)
 
+    def _layers(self, ctx: SearchContext, state: torch.Tensor, actions: torch.Tensor, layers, reuse: bool) -> torch.Tensor:
+        """T's factorised first layer on every (state, action) pair, then ``layers``: ``[rows, width]``.
+
+        The first pre-activation is ``(W_a g(a) + b)`` from the context's table plus ``W_x x`` once per
+        state; with ``reuse`` every result lives in the context's scratch memory.
+        """
+        first = self.ddn.forward_dynamics.net[0]
+        rows = actions.numel()
+        state_term = state @ first.weight[:, : self.ddn.latent_dim].t()  # [..., hidden], once per state
+        dst = ctx.buffer("T0", (rows, first.out_features), state) if reuse else None
+        out = torch.index_select(ctx.action_table, 0, actions.reshape(-1), out=dst)
+        out.view(*actions.shape, -1).add_(state_term.unsqueeze(-2))  # T's first pre-activation, in memory we own
+        for i, layer in enumerate(layers, start=1):
+            if type(layer) is nn.ReLU:
+                out = out.relu_()
+            elif type(layer) is nn.Linear:
+                dst = ctx.buffer(f"T{i}", (rows, layer.out_features), state) if reuse else None
+                out = torch.mm(out, layer.weight.t(), out=dst) if layer.bias is None else torch.addmm(layer.bias, out, layer.weight.t(), out=dst)
+            else:
+                out = layer(out)
+        return out
+
     def successors(self, ctx: SearchContext, state: torch.Tensor, actions: torch.Tensor, reuse: bool = False) -> torch.Tensor:
         """Next states for every (state, action) pair: ``state [..., L]``, ``actions [..., k]`` -> ``[..., k, L]``.
 
@@ -340,24 +362,8 @@ class LatentSearch:
         if ctx.action_table is None:  # a forward dynamics this module cannot factorise: the plain call
             expanded = state.unsqueeze(-2).expand(*actions.shape, state.shape[-1])
             return fd(expanded, self.ddn.embed(actions)).mean
-        first = fd.net[0]
         latent = self.ddn.latent_dim
-        rows = actions.numel()
-        state_term = state @ first.weight[:, :latent].t()  # [..., hidden]
-        dst = ctx.buffer("T0", (rows, first.out_features), state) if reuse else None
-        out = torch.index_select(ctx.action_table, 0, actions.reshape(-1), out=dst)
-        out.view(*actions.shape, -1).add_(state_term.unsqueeze(-2))  # T's first pre-activation, in memory we own
-        for i, layer in enumerate(fd.net[1:], start=1):
-            if type(layer) is nn.ReLU:
-                out = out.relu_()
-            elif type(layer) is nn.Linear:
-                dst = ctx.buffer(f"T{i}", (rows, layer.out_features), state) if reuse else None
-                if layer.bias is None:
-                    out = torch.mm(out, layer.weight.t(), out=dst)
-                else:
-                    out = torch.addmm(layer.bias, out, layer.weight.t(), out=dst)
-            else:
-                out = layer(out)
+        out = self._layers(ctx, state, actions, fd.net[1:], reuse)
         out = out.view(*actions.shape, -1)
         mean = out[..., :latent] if fd.learned_variance else out
         if fd.residual:
@@ -385,23 +391,12 @@ class LatentSearch:
             states = self.successors(ctx, state, actions, reuse=True)
             return states, self.score(states, goal, cum_log_prior, ctx), False
         latent = self.ddn.latent_dim
-        first, last = net[0], net[-1]
-        rows = actions.numel()
-        out = torch.index_select(ctx.action_table, 0, actions.reshape(-1), out=ctx.buffer("T0", (rows, first.out_features), state))
-        state_term = state @ first.weight[:, :latent].t()  # [..., hidden], once per state
+        last = net[-1]
+        out = self._layers(ctx, state, actions, net[1:-1], reuse=True)
         offset = -goal if last.bias is None else last.bias[:latent] - goal
         if fd.residual:
             offset = offset + state.unsqueeze(-2)
-        out.view(*actions.shape, -1).add_(state_term.unsqueeze(-2))
-        for i, layer in enumerate(net[1:-1], start=1):
-            if type(layer) is nn.ReLU:
-                out = out.relu_()
-            elif type(layer) is nn.Linear:
-                dst = ctx.buffer(f"T{i}", (rows, layer.out_features), state)
-                out = torch.mm(out, layer.weight.t(), out=dst) if layer.bias is None else torch.addmm(layer.bias, out, layer.weight.t(), out=dst)
-            else:
-                out = layer(out)
-        values = torch.mm(out, last.weight[:latent].t(), out=ctx.buffer("T_last", (rows, latent), state))
+        values = torch.mm(out, last.weight[:latent].t(), out=ctx.buffer("T_last", (out.shape[0], latent), state))
         values = values.view(*actions.shape, latent).add_(offset)  # x' - x_g
         scores = torch.linalg.vector_norm(values, dim=-1).square_().neg_()
         if self.prior_weight != 0.0:
