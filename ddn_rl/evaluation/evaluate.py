@@ -110,6 +110,16 @@ def shuffle_middle(num: int, n: int, generator: torch.Generator) -> torch.Tensor
     return torch.cat([first, middle, last], dim=1)
 
 
+def order_shuffled_clips(system, batch, generator: torch.Generator, device=None) -> torch.Tensor:
+    """Shuffle the middle clips of each window of ``batch`` (``generator``) and let ``system.order``
+    put them back; returns ``[B, T+1]``: the true index of the clip placed at each position."""
+    clips = walkthrough_clips(batch).cpu()
+    sigma = shuffle_middle(clips.shape[0], clips.shape[1], generator)
+    shuffled = torch.take_along_dim(clips, sigma[..., None], dim=1)
+    perm = system.order(shuffled if device is None else shuffled.to(device)).to("cpu").long()
+    return torch.take_along_dim(sigma, perm, dim=1)
+
+
 @torch.no_grad()
 def evaluate_walkthrough(
     system, dataset, batch_size: int = 1024, seed: int = 0, confidence: float = 0.9, n_resamples: int = 1000, device=None
@@ -121,17 +131,9 @@ def evaluate_walkthrough(
     against the identity.
     """
     gen = torch.Generator().manual_seed(seed)
-    predicted = []
     if hasattr(system, "eval"):
         system.eval()
-    for batch in dataset.iter_windows(batch_size):
-        clips = walkthrough_clips(batch)
-        sigma = shuffle_middle(clips.shape[0], clips.shape[1], gen)
-        shuffled = torch.take_along_dim(clips, sigma[..., None], dim=1)
-        if device is not None:
-            shuffled = shuffled.to(device)
-        perm = system.order(shuffled).to("cpu").long()
-        predicted.append(torch.take_along_dim(sigma, perm, dim=1))
+    predicted = [order_shuffled_clips(system, batch, gen, device) for batch in dataset.iter_windows(batch_size)]
     if not predicted:
         raise ValueError("the dataset has no windows to evaluate")
     pred = torch.cat(predicted).numpy()

@@ -206,7 +206,7 @@ def evaluate_windows(system, data, batch_size: int = 256, with_loss: bool = True
 
     plans = getattr(system, "supports_planning", True)
     if not plans:
-        from ddn_rl.evaluation.evaluate import shuffle_middle, walkthrough_clips
+        from ddn_rl.evaluation.evaluate import order_shuffled_clips
 
         shuffles = torch.Generator().manual_seed(seed)
     ctx = ddist.current_context()
@@ -232,11 +232,8 @@ def evaluate_windows(system, data, batch_size: int = 256, with_loss: bool = True
                     preds.append(system.plan(planning_query(batch))["plan"].cpu())
                     gts.append(batch["action"].cpu())
                 else:  # the clip each position gets, as an index into the true order
-                    clips = walkthrough_clips(batch).cpu()
-                    sigma = shuffle_middle(clips.shape[0], clips.shape[1], shuffles)
-                    perm = system.order(torch.take_along_dim(clips, sigma[..., None], dim=1).to(device)).cpu().long()
-                    preds.append(torch.take_along_dim(sigma, perm, dim=1))
-                    gts.append(torch.arange(clips.shape[1]).expand(clips.shape[0], -1))
+                    preds.append(order_shuffled_clips(system, batch, shuffles, device))
+                    gts.append(torch.arange(preds[-1].shape[1]).expand(b, -1))
                 count += b
     finally:
         system.train(was_training)
