@@ -9,7 +9,8 @@ Measures (medians over repeats, ``torch.set_num_threads`` left at its default):
 - plans/s of :class:`~ddn_rl.planners.QueuePlanner` (β = 20T, η = 20, ε = 1e-5) on the same model,
   on fewer queries (it plans one query at a time, so its cost per plan does not depend on the batch),
   with torch's default threads and with one thread (its small ops are often faster on one), and the
-  speed-up of the beam planner at batch 1024 over the faster of the two (target: >= 50x);
+  speed-up of the beam planner at batch 1024 over the faster of the two (target: >= 50x), as the
+  median over rounds of the ratio within a round (both timed back to back, under the same load);
 - the whole CrossTask test split of the default protocol (pdpp split, 105 actions, T = 3), planned in
   one call (target: < 5 s); the windows come from ``ddn_rl.data``'s dataset (stand-in features) or,
   with ``--no-dataset`` or when it cannot be built, their count from the annotations and random features;
@@ -281,17 +282,34 @@ def main(argv=None) -> dict:
     result["beam"], result["queue"] = beam_rows, queue_rows
     largest = max(args.batches)
 
+    def faster_queue(horizon: int, key: str) -> dict:
+        # the queue form's faster thread setting (default threads or one thread) at this horizon
+        return max((q for q in queue_rows if q["horizon"] == horizon), key=lambda q: q[key])
+
     def speedup(key: str) -> dict:
-        # against the queue form's faster thread setting of the same horizon
+        # ratio of the medians: beam plans/s at the largest batch over the faster queue setting's
         out = {}
         for horizon in args.horizons:
             beam = next(r[key] for r in beam_rows if r["horizon"] == horizon and r["batch"] == largest)
-            out[f"T={horizon}, beam batch {largest}"] = beam / max(q[key] for q in queue_rows if q["horizon"] == horizon)
+            out[f"T={horizon}, beam batch {largest}"] = beam / faster_queue(horizon, key)[key]
         return out
 
-    result["speedup_over_queue"] = speedup("plans_per_s")
+    def per_round_speedups(horizon: int) -> list[float]:
+        # the ratio within each round (beam and queue measured back to back, so under the same load)
+        beam = next(r for r in beam_rows if r["horizon"] == horizon and r["batch"] == largest)
+        queue = faster_queue(horizon, "plans_per_s")
+        return [(largest / b) / (queue["queries"] / q) for b, q in zip(beam["times_s"], queue["times_s"])]
+
+    rounds = {f"T={h}, beam batch {largest}": per_round_speedups(h) for h in args.horizons}
+    result["speedup_over_queue"] = {k: statistics.median(v) for k, v in rounds.items()}
+    result["speedup_over_queue_per_round"] = rounds
+    result["speedup_over_queue_ratio_of_medians"] = speedup("plans_per_s")
     result["speedup_over_queue_cpu_time"] = speedup("plans_per_cpu_s")
-    result["speedup_note"] = "beam plans/s at the largest batch over the queue form's plans/s at its faster thread setting (default threads or one thread), same horizon, same run"
+    result["speedup_note"] = (
+        "median over rounds of (beam plans/s at the largest batch) / (queue plans/s at its faster thread setting, "
+        "default threads or one thread), each round timing both back to back in this run; "
+        "speedup_over_queue_ratio_of_medians divides the medians instead"
+    )
     for key, value in result["speedup_over_queue"].items():
         print(f"speed-up {key}: {value:.1f}x", flush=True)
 
