@@ -1,0 +1,37 @@
+"""The benchmark scripts run and write their JSON (smoke sizes; no timing is asserted)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(script: str, *args: str, tmp_path: Path):
+    env = {**os.environ, "DDN_RL_CACHE": str(tmp_path / "cache")}  # never the user's cache
+    cmd = [sys.executable, str(ROOT / "benchmarks" / script), *args]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT, env=env)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    return proc
+
+
+def test_plan_benchmark_smoke(tmp_path):
+    out = tmp_path / "plan.json"
+    run("plan.py", "--quick", "--out", str(out), tmp_path=tmp_path)
+    result = json.loads(out.read_text())
+    assert {row["batch"] for row in result["beam"]} == {1, 64}
+    assert {row["torch_threads"] for row in result["queue"]} >= {1}
+    (key,) = result["speedup_over_queue"]
+    assert result["speedup_over_queue"][key] > 0 and len(result["speedup_over_queue_per_round"][key]) == 2
+    assert result["beam"][0]["flops_per_plan"]["total"] > 0
+
+
+def test_train_benchmark_smoke(tmp_path):
+    out = tmp_path / "train.json"
+    run("train.py", "--steps", "2", "--repeats", "1", "--batch-size", "16", "--obs-dim", "32", "--out", str(out), tmp_path=tmp_path)
+    result = json.loads(out.read_text())
+    assert result["ratio_library_over_plain"] > 0 and result["batch_size"] == 16
