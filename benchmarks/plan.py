@@ -242,7 +242,7 @@ def main(argv=None) -> dict:
             planner = BeamPlanner(ddn, horizon, beam_width=beam_width, expand_k=expand_k)
             td = random_queries(batch, 3200).to(device)
             jobs.append(("beam", batch, partial(planner.plan, td), 4 if batch == 1 else 1))
-        queue = QueuePlanner(ddn, horizon)
+        queue = QueuePlanner(ddn, horizon, threads=None)  # thread count set here, not by the planner
         queue_td = random_queries(args.queue_queries, 3200, seed=2).to(device)
         jobs.append(("queue", args.queue_queries, partial(queue.plan, queue_td), 1))
         if torch.get_num_threads() > 1:  # its small ops can be faster on one thread: measure that too

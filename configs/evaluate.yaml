@@ -19,6 +19,13 @@ confidence: 0.9         # bootstrap interval level
 bootstrap_resamples: 1000
 walkthrough: true       # also order the shuffled clips of each window (systems that support it)
 examples: 25            # example plans (in words) in the printed output and the W&B table
+planner:                # override the checkpoint's model.planner for this evaluation (null: keep it)
+  type: null            #   beam | queue (the paper's priority-queue form)
+  beam_width: null      #   eta
+  expand_k: null        #   actions each node expands
+  prior_weight: null    #   lambda in -||x - x_g||^2 + lambda * sum log P
+  expansion: null       #   topk | sample
+  mode: null            #   ddn | no_t | no_p
 
 hydra:
   run:

@@ -127,6 +127,11 @@ def run(cfg: DictConfig) -> Path:
     checkpoint = find_checkpoint(cfg.checkpoint)
     payload = load_checkpoint(checkpoint)
     system = load_system(checkpoint, map_location=device)
+    planner_overrides = {k: v for k, v in (OmegaConf.to_container(cfg.get("planner") or {}, resolve=True)).items() if v is not None}
+    if planner_overrides:  # plan the same weights differently (queue form, beam width, λ ...)
+        if not hasattr(system, "set_planner"):
+            raise ValueError(f"planner: the {system.system_name} system has no planner options to override")
+        system.set_planner(planner_overrides, prefix="planner")
     data = make_test_data(cfg, checkpoint, payload)
     if (data.obs_dim, data.num_actions) != (system.obs_dim, system.num_actions):
         raise ValueError(f"checkpoint {checkpoint} was trained on obs_dim {system.obs_dim} / {system.num_actions} actions, "
@@ -190,6 +195,7 @@ def run(cfg: DictConfig) -> Path:
         "horizon": data.horizon,
         "feature_source": data.feature_source,
         "data_report": data.report,
+        "planner": (getattr(system, "config", None) or {}).get("planner"),
         "planning": planning,
         "walkthrough": walk,
         "plan_seconds": plan_s,

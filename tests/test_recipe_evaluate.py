@@ -46,6 +46,20 @@ def test_evaluate_plans_every_test_window(trained):
     assert (out / "accuracy_by_step.png").stat().st_size > 0
 
 
+def test_evaluate_with_another_planner(trained, tmp_path):
+    # the same weights planned with the paper's queue form and λ = 1; the planner used is recorded
+    base, cache, train_dir = trained
+    out = tmp_path / "queue"
+    proc = run("evaluate.py", f"checkpoint={train_dir}", "planner.type=queue", "planner.prior_weight=1.0", "walkthrough=false",
+               "logger=none", "bootstrap_resamples=20", f"data.cache_root={cache}", f"hydra.run.dir={out}")
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    planner = json.loads((out / "results.json").read_text())["planner"]
+    assert planner["type"] == "queue" and planner["prior_weight"] == 1.0
+    proc = run("evaluate.py", f"checkpoint={train_dir}", "planner.beam_width=0", "logger=none", f"data.cache_root={cache}",
+               f"hydra.run.dir={tmp_path / 'bad'}")
+    assert proc.returncode == 2 and "planner.beam_width" in proc.stderr
+
+
 def test_evaluate_bad_inputs_are_clear(trained, tmp_path):
     base, cache, _ = trained
     proc = run("evaluate.py", f"checkpoint={tmp_path / 'missing.pt'}", "logger=none", f"hydra.run.dir={tmp_path / 'a'}")

@@ -87,3 +87,20 @@ def test_plan_rejects_bad_inputs():
         system.plan(TensorDict({"observation": bad, "goal_observation": torch.zeros(2, OBS)}, [2]))
     with pytest.raises(ValueError, match="clips"):
         system.order(torch.zeros(2, 4, 3))
+
+
+def test_set_planner_replans_the_same_weights():
+    from ddn_rl.planners import BeamPlanner, PlanningInputError, QueuePlanner
+
+    system = build("ddn", planner={"beam_width": 3, "chunk_size": 4})
+    td = TensorDict({"observation": torch.randn(4, OBS), "goal_observation": torch.randn(4, OBS)}, [4])
+    assert isinstance(system.planner(), BeamPlanner)
+    weights = {k: v.clone() for k, v in system.state_dict().items()}
+    options = system.set_planner({"type": "queue"})
+    assert options == {"type": "queue", "beam_width": 3}  # the beam's chunk_size does not carry over
+    assert isinstance(system.planner(), QueuePlanner) and system.config["planner"] == options
+    assert system.plan(td.clone())["plan"].shape == (4, T)
+    assert all(torch.equal(v, system.state_dict()[k]) for k, v in weights.items())
+    with pytest.raises(PlanningInputError, match="planner.beam_widht"):
+        system.set_planner({"beam_widht": 2}, prefix="planner")
+    assert system.config["planner"] == options  # unchanged by the refused options

@@ -68,6 +68,9 @@ class QueuePlanner(LatentMPCPlanner):
             :class:`~ddn_rl.planners.BeamPlanner` (``beam_width`` is the queue bound ``η``).
         max_iterations: ``β``, the number of pops (default ``20 · horizon``, per planned horizon).
         epsilon: ``ε``, stop once a finished plan has ``||x_T - x_g||² < ε``.
+        threads: torch's intra-op threads during a search on CPU (default 1: its ops, one node at a
+            time, are too small to split; measured 4x faster than 2 threads with passive OpenMP
+            waits); restored after. ``None``: leave torch's setting.
     """
 
     def __init__(
@@ -81,9 +84,11 @@ class QueuePlanner(LatentMPCPlanner):
         mode: str | None = None,
         max_iterations: int | None = None,
         epsilon: float = 1e-5,
+        threads: int | None = 1,
         action_key="action",
     ):
         super().__init__(ddn, horizon, beam_width, expand_k, prior_weight, expansion, mode, action_key)
+        self.threads = None if threads is None else positive_int("threads", threads)
         self._max_iterations = None if max_iterations is None else positive_int("max_iterations", max_iterations)
         epsilon = float(epsilon)
         if not epsilon >= 0:
@@ -100,7 +105,13 @@ class QueuePlanner(LatentMPCPlanner):
 
     def _search(self, start: SearchStart, horizon: int) -> dict:
         ctx = self.search.context()
-        results = [self._search_one(ctx, start, i, horizon) for i in range(start.state.shape[0])]
+        threads = torch.get_num_threads()
+        if self.threads is not None and start.state.device.type == "cpu":
+            torch.set_num_threads(self.threads)
+        try:
+            results = [self._search_one(ctx, start, i, horizon) for i in range(start.state.shape[0])]
+        finally:
+            torch.set_num_threads(threads)
         count = min(len(r[0]) for r in results)
         plans, states, scores, log_probs, roots = [], [], [], [], []
         for finished, root_hidden in results:

@@ -122,6 +122,30 @@ class DDNSystem(PlanningSystem):
             planners[key] = build_planner(self.ddn, horizon, **self.config["planner"])
         return planners[key]
 
+    def set_planner(self, options: Mapping[str, Any], prefix: str = "model.planner") -> dict:
+        """Plan from now on with ``model.planner`` updated by ``options`` (e.g. ``{"type": "queue"}``,
+        ``{"prior_weight": 1.0}``); the weights are untouched. Bad options raise naming the key, and
+        leave the planner as it was. Returns the new planner options.
+
+        Examples:
+            >>> system = DDNSystem(8, 4, 3, {"latent_dim": 8, "hidden_dim": 8, "prior_hidden": 8})
+            >>> system.set_planner({"type": "queue", "beam_width": 5})["type"]
+            'queue'
+        """
+        from ddn_rl.planners import build_planner
+        from ddn_rl.planners.factory import PLANNERS, planner_options
+
+        options = _plain(options)
+        merged = {**self.config["planner"], **options}
+        kind = merged.get("type", "beam")
+        if kind in PLANNERS:  # options the new type does not take (e.g. the beam's chunk_size) do not carry over
+            known = planner_options(kind)
+            merged = {k: v for k, v in merged.items() if k in known or k in options}
+        build_planner(self.ddn, self.horizon, prefix=prefix, **merged)  # validates before anything changes
+        self.config = {**self.config, "planner": merged}
+        self.__dict__["_planners"] = {}
+        return merged
+
     def plan(self, td):
         """Plan ``td`` ([B] with ``observation``, ``goal_observation``): adds ``plan`` [B, T] and friends."""
         self.check_inputs(td)
