@@ -127,7 +127,9 @@ def run(cfg: DictConfig) -> Path:
     checkpoint = find_checkpoint(cfg.checkpoint)
     payload = load_checkpoint(checkpoint)
     system = load_system(checkpoint, map_location=device)
-    planner_overrides = {k: v for k, v in (OmegaConf.to_container(cfg.get("planner") or {}, resolve=True)).items() if v is not None}
+    planner_node = cfg.get("planner")  # null values: keep the checkpoint's option
+    planner_overrides = {} if planner_node is None else {
+        k: v for k, v in OmegaConf.to_container(planner_node, resolve=True).items() if v is not None}
     if planner_overrides:  # plan the same weights differently (queue form, beam width, λ ...)
         if not hasattr(system, "set_planner"):
             raise ValueError(f"planner: the {system.system_name} system has no planner options to override")
