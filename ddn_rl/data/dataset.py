@@ -18,6 +18,12 @@ traj_key="episode")`` (uniform over videos, then over starts) works too; a plain
 ``SamplerWithoutReplacement``/``RandomSampler`` is turned into the equivalent ``WindowSampler``.
 ``iter_windows()`` yields every window of the split exactly once in a fixed order (evaluation).
 
+Loading a cache entry never unpickles and never writes: the entry must hold exactly the files curation
+writes (:func:`split_layout`, :func:`entry_files`), each listed in its manifest with the right size (and
+checksums, see ``ddn_rl.data.cache``), and each ``.memmap`` file is opened read-only (copy-on-write) with
+``numpy.memmap`` from the dtype and shape the layout prescribes. Anything else is a
+:class:`~ddn_rl.data.cache.CacheIntegrityError` naming the file (``docs/data.md``, "Cache integrity").
+
 The dataset is registered as ``"crosstask"``: ``torchrl.data.datasets.load_dataset("crosstask:train",
 horizon=3, config=...)``.
 
@@ -40,8 +46,10 @@ Examples:
 
 from __future__ import annotations
 
+import json
 import logging
 import os
+import time
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -61,7 +69,20 @@ from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter, Writer
 
 from ..utils.io import atomic_write_json
 from .annotations import CrossTaskRelease, load_crosstask
-from .cache import REPORT_FILE, build_atomically, cache_key, is_complete, read_meta, resolve_cache_root
+from .cache import (
+    META_FILE,
+    REPORT_FILE,
+    VERIFY_MODES,
+    CacheIntegrityError,
+    build_atomically,
+    cache_key,
+    check_file_set,
+    is_complete,
+    read_manifest,
+    rebuild_hint,
+    resolve_cache_root,
+    verify_files,
+)
 from .curation import (
     CURATION_VERSION,
     SPLITS,
@@ -71,10 +92,17 @@ from .curation import (
     curate,
     validate_horizon,
 )
-from .features import FeatureSource, make_feature_source
+from .features import FEATURE_DIM, FeatureSource, make_feature_source
 from .samplers import WindowSampler
 
 logger = logging.getLogger(__name__)
+
+#: Version of the on-disk layout of an entry (part of the cache key: entries written before the manifest
+#: and the layout record existed are never looked at, a new one is curated next to them).
+CACHE_LAYOUT_VERSION = 2
+#: ``$DDN_RL_CACHE_VERIFY`` picks the default checksum verification of a load (``sampled``).
+VERIFY_ENV = "DDN_RL_CACHE_VERIFY"
+_TD_META = "meta.json"  # tensordict's own description of a memmapped folder (plain JSON; never loaded by us)
 
 #: The keys of a window batch (``docs/architecture.md``), besides the optional frames.
 WINDOW_KEYS = (
@@ -102,6 +130,7 @@ def ensure_curated(
         "options": config.cache_options(),
         "release": release.fingerprint(),
         "features": source.fingerprint(),
+        "layout": CACHE_LAYOUT_VERSION,
     }
     path = resolve_cache_root(root) / "crosstask" / f"{source.name}-T{horizon}-{cache_key(key_inputs)}"
     if is_complete(path):
@@ -117,9 +146,9 @@ def ensure_curated(
         splits = {}
         for split in SPLITS:
             f = tmp / f"{split}.windows.npy"
-            splits[split] = {"windows": int(np.load(f).shape[0]) if f.exists() else 0,
+            splits[split] = {"windows": int(np.load(f, allow_pickle=False).shape[0]) if f.exists() else 0,
                              "rows": report["splits"][split]["total"]["steps"]}
-        return {
+        meta = {
             "key_inputs": key_inputs,
             "horizon": horizon,
             "obs_dim": config.obs_dim,
@@ -134,8 +163,173 @@ def ensure_curated(
             "frames": config.window().frames,
             "splits": splits,
         }
+        meta["layout"] = {split: split_layout(meta, split) for split in SPLITS}
+        # what curation wrote must be exactly what the loader will accept (catches drift at build time)
+        expected = entry_files(meta) - {META_FILE}
+        present = {f.relative_to(tmp).as_posix() for f in tmp.rglob("*") if not f.is_dir()}
+        if present != expected:
+            raise RuntimeError(f"curation wrote {sorted(present - expected)} and not {sorted(expected - present)}: "
+                               "the cache layout of ddn_rl.data.dataset.split_layout is out of date")
+        for split in SPLITS:
+            if meta["splits"][split]["rows"]:
+                _check_tensordict_meta(tmp, split, meta["layout"][split])
+        return meta
 
     return build_atomically(path, build)
+
+
+# ---- the cache layout and its safe, read-only loading --------------------------------------------------
+def split_layout(meta: dict[str, Any], split: str) -> dict[str, dict[str, Any]]:
+    """``{file under <split>/: {"dtype", "shape"}}`` of the tensors curation writes for ``split``."""
+    rows, dim = meta["splits"][split]["rows"], meta["obs_dim"]
+    layout = {
+        "observation.memmap": ("float32", [rows, dim]),
+        "next/observation.memmap": ("float32", [rows, dim]),
+        "action.memmap": ("int64", [rows]),
+        "task.memmap": ("int64", [rows]),
+        "episode.memmap": ("int64", [rows]),
+        "next/done.memmap": ("bool", [rows, 1]),
+        "next/terminated.memmap": ("bool", [rows, 1]),
+        "next/truncated.memmap": ("bool", [rows, 1]),
+    }
+    if meta["keep_frames"]:
+        layout["observation_frames.memmap"] = ("float32", [rows, meta["frames"], FEATURE_DIM])
+        layout["next/observation_frames.memmap"] = ("float32", [rows, meta["frames"], FEATURE_DIM])
+    return {name: {"dtype": dtype, "shape": shape} for name, (dtype, shape) in layout.items()}
+
+
+def entry_files(meta: dict[str, Any]) -> set[str]:
+    """Every file of a complete entry but ``manifest.json`` and ``COMPLETE``."""
+    files = {META_FILE, REPORT_FILE}
+    for split in SPLITS:
+        if meta["splits"][split]["rows"]:
+            files |= {f"{split}.windows.npy", f"{split}/{_TD_META}", f"{split}/next/{_TD_META}"}
+            files |= {f"{split}/{name}" for name in split_layout(meta, split)}
+    return files
+
+
+def _check_tensordict_meta(entry: Path, split: str, layout: dict[str, dict[str, Any]]) -> None:
+    """tensordict's ``meta.json`` files of ``split`` declare exactly the layout's tensors (no other key)."""
+    for folder in ("", "next/"):
+        path = entry / split / folder / _TD_META
+        try:
+            declared = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise CacheIntegrityError(f"{path}: unreadable ({err}); {rebuild_hint(entry)}") from None
+        if not isinstance(declared, dict):
+            raise CacheIntegrityError(f"{path}: not a JSON object; {rebuild_hint(entry)}")
+        wanted = {n[len(folder):-len(".memmap")] for n in layout if n.startswith(folder) and "/" not in n[len(folder):]}
+        if not folder:
+            wanted.add("next")
+        keys = {k for k, v in declared.items() if isinstance(v, dict)}
+        for key in sorted(keys ^ wanted):
+            why = "declares an unexpected entry" if key in keys else "lacks the entry"
+            raise CacheIntegrityError(f"{path}: {why} {key!r}; {rebuild_hint(entry)}")
+        for key in keys:
+            rec, name = declared[key], f"{folder}{key}.memmap"
+            if key == "next" and not folder:
+                ok = rec.get("type") == "TensorDict"
+            else:
+                ok = rec.get("dtype") == f"torch.{layout[name]['dtype']}" and rec.get("shape") == layout[name]["shape"]
+            if not ok:
+                raise CacheIntegrityError(f"{path}: entry {key!r} is {rec}, not as curation writes it; {rebuild_hint(entry)}")
+
+
+def _checked_meta(entry: Path, manifest: dict[str, Any], mode: str) -> dict[str, Any]:
+    verify_files(entry, manifest, [META_FILE], mode)  # small: always checksummed in full
+    path = entry / META_FILE
+    try:
+        meta = json.loads(path.read_text())
+        ints = [meta["obs_dim"], meta["horizon"], meta["frames"]]
+        ints += [meta["splits"][s][k] for s in SPLITS for k in ("rows", "windows")]
+        ok = (all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in ints)
+              and isinstance(meta["keep_frames"], bool) and isinstance(meta["layout"], dict))
+    except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError):
+        ok = False
+    if not ok:
+        raise CacheIntegrityError(f"{path}: malformed (not as curation writes it); {rebuild_hint(entry)}")
+    for split in SPLITS:
+        if meta["layout"].get(split) != split_layout(meta, split) or set(meta["layout"]) != set(SPLITS):
+            raise CacheIntegrityError(f"{path}: the recorded layout of {split!r} is not the one curation writes; "
+                                      f"{rebuild_hint(entry)}")
+    return meta
+
+
+def _default_verify(verify: str | None) -> str:
+    verify = verify if verify is not None else (os.environ.get(VERIFY_ENV) or "sampled")
+    if verify not in VERIFY_MODES:
+        raise ConfigError(f"verify: {verify!r} is not one of {', '.join(map(repr, VERIFY_MODES))} "
+                          f"(argument or ${VERIFY_ENV})")
+    return verify
+
+
+def load_cached_split(
+    entry: str | os.PathLike, split: str, horizon: int, verify: str | None = None,
+) -> tuple[dict[str, Any], TensorDict, torch.Tensor]:
+    """``(meta, rows, window_starts)`` of ``split`` from a complete entry: checked, without pickle, read-only.
+
+    The entry must hold exactly :func:`entry_files` (no other file, each a regular file listed in the
+    manifest with its size); ``meta.json``, ``report.json``, tensordict's ``meta.json`` files and the window
+    index are checksummed in full, the split's ``.memmap`` files as ``verify`` says (``'sampled'``
+    default, ``$DDN_RL_CACHE_VERIFY``; see ``ddn_rl.data.cache``). Every tensor is a copy-on-write
+    ``numpy.memmap`` of its file (writes to it never reach the file). Raises
+    :class:`~ddn_rl.data.cache.CacheIntegrityError` (one line naming the file) otherwise.
+    """
+    entry = Path(entry)
+    mode = _default_verify(verify)
+    t0 = time.perf_counter()
+    manifest = read_manifest(entry)
+    meta = _checked_meta(entry, manifest, mode)
+    if meta["horizon"] != horizon:
+        raise CacheIntegrityError(f"{entry / META_FILE}: horizon {meta['horizon']}, expected {horizon}; {rebuild_hint(entry)}")
+    expected = entry_files(meta)
+    check_file_set(entry, manifest, expected)
+    # sizes of every file; checksums of this split's files (small ones in full)
+    names = sorted(n for n in expected if n != META_FILE)
+    mine = [n for n in names if n.startswith((f"{split}/", f"{split}.")) or n == REPORT_FILE]
+    verify_files(entry, manifest, [n for n in names if n not in mine], "sizes")
+    done = verify_files(entry, manifest, mine, mode)
+    layout = meta["layout"][split]
+    rows = meta["splits"][split]["rows"]
+    if rows == 0:  # the split has no windows: no files (the dataset reports it)
+        return meta, TensorDict({}, batch_size=[0]), torch.zeros(0, dtype=torch.int64)
+    _check_tensordict_meta(entry, split, layout)
+    starts_path = entry / f"{split}.windows.npy"
+    try:
+        starts = np.load(starts_path, allow_pickle=False)
+    except ValueError as err:
+        raise CacheIntegrityError(f"{starts_path}: unreadable ({err}); {rebuild_hint(entry)}") from None
+    if (starts.dtype != np.int64 or starts.ndim != 1 or len(starts) != meta["splits"][split]["windows"]
+            or (len(starts) and (starts[0] < 0 or starts[-1] > rows - horizon or (np.diff(starts) <= 0).any()))):
+        raise CacheIntegrityError(f"{starts_path}: not {meta['splits'][split]['windows']} increasing int64 window "
+                                  f"starts in [0, {rows - horizon}]; {rebuild_hint(entry)}")
+    fields = {}
+    for name, rec in layout.items():
+        arr = np.memmap(entry / split / name, dtype=np.dtype(rec["dtype"]), mode="c", shape=tuple(rec["shape"]))
+        fields[tuple(name[: -len(".memmap")].split("/"))] = torch.from_numpy(arr)
+    data = TensorDict(fields, batch_size=[rows])
+    if done["mtime_changed"]:
+        logger.warning("%d file(s) of %s changed their modification time since curation (copied without -p, or "
+                       "written to?); their full checksums match: %s", len(done["mtime_changed"]), entry,
+                       ", ".join(done["mtime_changed"]))
+    logger.debug("verified %s (%s, %.1f MB checksummed) in %.3f s", entry, mode, done["bytes_checksummed"] / 1e6,
+                 time.perf_counter() - t0)
+    return meta, data, torch.from_numpy(np.array(starts))
+
+
+def verify_cache_entry(entry: str | os.PathLike, verify: str = "full") -> dict[str, Any]:
+    """Check a whole entry (every split) as a load would, by default with full checksums; returns a summary."""
+    entry = Path(entry)
+    mode = _default_verify(verify)
+    manifest = read_manifest(entry)
+    meta = _checked_meta(entry, manifest, mode)
+    expected = entry_files(meta)
+    check_file_set(entry, manifest, expected)
+    done = verify_files(entry, manifest, sorted(expected), mode)
+    for split in SPLITS:
+        if meta["splits"][split]["rows"]:
+            load_cached_split(entry, split, meta["horizon"], "sizes")
+    return {"entry": str(entry), "verify": mode, "files": done["files"], "bytes_checksummed": done["bytes_checksummed"]}
 
 
 class CrossTaskPlanning(BaseDatasetExperienceReplay):
@@ -155,6 +349,8 @@ class CrossTaskPlanning(BaseDatasetExperienceReplay):
         progress: show a progress bar if the split must be curated first.
         writer, transform, collate_fn, pin_memory, prefetch: as for any TorchRL replay buffer
             (``transform`` sees the flat rows, before they are cut into windows).
+        verify: checksum verification of the cached files: ``'sampled'`` (default, or
+            ``$DDN_RL_CACHE_VERIFY``), ``'full'`` or ``'sizes'``; see :func:`load_cached_split`.
     """
 
     def __init__(
@@ -174,6 +370,7 @@ class CrossTaskPlanning(BaseDatasetExperienceReplay):
         collate_fn: Callable | None = None,
         pin_memory: bool = False,
         prefetch: int | None = None,
+        verify: str | None = None,
     ):
         if split not in SPLITS:
             raise ConfigError(f"split: {split!r} is not one of {', '.join(map(repr, SPLITS))}")
@@ -183,8 +380,9 @@ class CrossTaskPlanning(BaseDatasetExperienceReplay):
             raise ConfigError(f"batch_size: expected an integer >= 1, got {batch_size!r}")
         self.config = config if config is not None else CurationConfig()
         self.root = resolve_cache_root(root)
+        verify = _default_verify(verify)
         self._cache_path = ensure_curated(self.config, self._horizon, self.root, progress=progress)
-        self._meta = read_meta(self._cache_path)
+        self._meta, data, self._window_starts = load_cached_split(self._cache_path, split, self._horizon, verify)
         info = self._meta["splits"][split]
         if info["windows"] == 0:
             raise ConfigError(
@@ -192,8 +390,6 @@ class CrossTaskPlanning(BaseDatasetExperienceReplay):
                 f"(split={self.config.split!r}, val_fraction={self.config.val_fraction}, "
                 f"short_video={self.config.short_video!r}); see {self._cache_path / REPORT_FILE}"
             )
-        data = TensorDict.load_memmap(self._cache_path / split)
-        self._window_starts = torch.from_numpy(np.load(self._cache_path / f"{split}.windows.npy"))
         self._row_window = torch.full((data.shape[0],), -1, dtype=torch.int64)
         self._row_window[self._window_starts] = torch.arange(len(self._window_starts))
         rank, world = shard if shard is not None else (0, 1)
