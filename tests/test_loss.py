@@ -166,7 +166,7 @@ def test_diagnostics():
     ddn, batch = make_ddn(), make_batch()
     out = DDNLoss(ddn)(batch)
     assert out.keys() >= {"loss_action_prior", "loss_world_model", "loss_action_reconstruction"}
-    assert DDNLoss(ddn).options()["action_input"] == "hard" and DDNLoss(ddn).options()["state_input"] == "observed"
+    assert DDNLoss(ddn).options()["action_input"] == "hard" and DDNLoss(ddn).options()["state_input"] == "observed_after"
     assert out["action_accuracy_per_step"].shape == (T,)
     assert 0 <= float(out["action_accuracy"]) <= 1
     assert float(out["latent_error"]) > 0 and float(out["latent_error_relative"]) > 0
@@ -232,3 +232,67 @@ def test_without_p_the_latent_space_collapses_and_with_p_it_does_not():
     # with P the cross-entropy keeps the states apart
     assert float(last_full["latent_std"]) > 2 * float(last_p["latent_std"])
     assert float(last_full["action_accuracy"]) > float(first_full["action_accuracy"])
+
+
+def test_observed_after_feeds_the_state_after_the_previous_step():
+    """The teacher-forced state of step t is f(o after step t-1): T's target, what the planner feeds back."""
+    ddn, batch = make_ddn(), make_batch()
+    loss = DDNLoss(ddn, state_input="observed_after", action_input="teacher")
+    out = loss(batch)
+    changed = batch.clone()
+    changed["observation"][:, 1:] += 5.0  # the observations at the start of steps 1.. are not read
+    assert torch.allclose(loss(changed)["loss_action_prior"], out["loss_action_prior"])
+    assert torch.allclose(loss(changed)["loss_world_model"], out["loss_world_model"])
+    nxt = ddn.encode(batch["next", "observation"])
+    inputs = torch.cat([ddn.encode(batch["observation"][:, :1]), nxt[:, :-1]], 1)
+    nll = sum(ddn.forward_dynamics(inputs[:, t], ddn.embed(batch["action"][:, t])).nll(nxt[:, t]).mean() for t in range(T))
+    assert torch.allclose(out["loss_world_model"], 0.001 * nll / T, atol=1e-7)
+    assert DDNLoss(ddn, state_input="observed").options()["state_input"] == "observed_start"  # the earlier name
+
+
+def test_rollout_loss_is_the_open_loop_nll_on_the_true_actions():
+    ddn, batch = make_ddn(), make_batch()
+    out = DDNLoss(ddn, rollout_weight=2.0)(batch)
+    x, nll = ddn.encode(batch["observation"][:, 0]), 0.0
+    for t in range(T):
+        pred = ddn.forward_dynamics(x, ddn.embed(batch["action"][:, t]))
+        nll = nll + pred.nll(ddn.encode(batch["next", "observation"][:, t])).mean()
+        x = pred.mean
+    assert torch.allclose(out["loss_rollout"], 2.0 * nll / T, atol=1e-6)
+    assert "loss_rollout" in DDNLoss(ddn, rollout_weight=2.0).out_keys and "loss_rollout" not in DDNLoss(ddn).out_keys
+
+
+def test_goal_contrast_ranks_the_true_plan_against_near_misses():
+    ddn, batch = make_ddn(), make_batch()
+    loss = DDNLoss(ddn, goal_contrast_weight=1.0, goal_contrast_negatives=4)
+    torch.manual_seed(0)
+    out = loss(batch)
+    value = out["loss_goal_contrast"]
+    assert torch.isfinite(value) and value > 0 and 0.0 <= float(out["goal_contrast_accuracy"]) <= 1.0
+    # with a T that maps every plan to the goal it cannot tell them apart: log(1 + K)
+    assert grad_norm(value, ddn.forward_dynamics.parameters()) > 0 and grad_norm(value, ddn.state_encoder.parameters()) > 0
+    plans = []
+    original = loss._rollout
+    loss._rollout = lambda start, actions: plans.append(actions) or original(start, actions)
+    loss(batch)
+    candidates = plans[-1].view(B, 5, T)
+    assert torch.equal(candidates[:, 0], batch["action"])
+    differ = (candidates[:, 1:] != batch["action"][:, None]).sum(-1)
+    assert bool((differ == 1).all())  # each negative changes exactly one step
+
+
+def test_latent_regulariser_penalises_a_collapsed_encoder():
+    ddn, batch = make_ddn(), make_batch()
+    out = DDNLoss(ddn, latent_reg_weight=1.0)(batch)
+    assert "loss_latent_reg" in out.keys() and grad_norm(out["loss_latent_reg"], ddn.state_encoder.parameters()) > 0
+    with torch.no_grad():
+        for p in ddn.state_encoder.parameters():
+            p.zero_()
+    assert float(DDNLoss(ddn, latent_reg_weight=1.0)(batch)["loss_latent_reg"]) == pytest.approx(0.99, abs=1e-3)  # std floor sqrt(1e-4)
+
+
+@pytest.mark.parametrize("key,value", [("rollout_weight", -1.0), ("goal_contrast_weight", float("inf")),
+                                       ("goal_contrast_negatives", 0), ("latent_reg_weight", "x")])
+def test_new_options_are_checked(key, value):
+    with pytest.raises(ValueError, match=f"model.loss.{key}"):
+        DDNLoss(make_ddn(), **{key: value})

@@ -32,7 +32,7 @@ def queries(batch, seed=1):
     )
 
 
-def exhaustive(ddn, td, horizon, prior_weight=0.0, mode="ddn"):
+def exhaustive(ddn, td, horizon, prior_weight=0.0, mode="ddn", distance_weight=1.0):
     """Enumerate all A^T plans with ddn.propose / ddn.transition; return (plans [A^T, T], scores [B, A^T])."""
     b = td.shape[0]
     plans = list(itertools.product(range(ddn.num_actions), repeat=horizon))
@@ -49,7 +49,7 @@ def exhaustive(ddn, td, horizon, prior_weight=0.0, mode="ddn"):
                 if mode != "no_t":
                     x = ddn.transition(x, prev)
             dist = (x - goal).pow(2).sum(-1)
-            scores[:, j] = log_p if mode == "no_t" else -dist + prior_weight * log_p
+            scores[:, j] = log_p if mode == "no_t" else -distance_weight * dist + prior_weight * log_p
     return torch.tensor(plans), scores
 
 
@@ -66,6 +66,50 @@ def test_equals_exhaustive_search(cls, prior_weight):
     assert torch.allclose(out["plan_score"], ranked.values[:, 0], atol=1e-5)
     assert torch.equal(out["plans"], plans[ranked.indices])  # the full ranking
     assert torch.allclose(out["plans_score"], ranked.values, atol=1e-5)
+
+
+@pytest.mark.parametrize("goal_term", ["every", "final"])
+@pytest.mark.parametrize("cls", [BeamPlanner, QueuePlanner])
+def test_likelihood_score_equals_exhaustive_search(cls, goal_term):
+    """score="likelihood": Σ log P + log N(x_g; x_T, σ²_0) with σ²_0 the calibrated goal variance."""
+    ddn, td = make_ddn(), queries(6)
+    with torch.no_grad():
+        ddn.goal_variance[:T] = torch.tensor([0.25, 2.0, 4.0])
+    opts = {"max_iterations": 1 + A + A * A} if cls is QueuePlanner else {}
+    planner = cls(ddn, T, beam_width=A**T, expand_k=A, prior_weight=1.0, score="likelihood", goal_term=goal_term, **opts)
+    out = planner.plan(td.clone())
+    plans, scores = exhaustive(ddn, td, T, prior_weight=1.0, distance_weight=0.5 / 0.25)
+    ranked = scores.sort(dim=1, descending=True)
+    assert torch.equal(out["plans"], plans[ranked.indices])
+    assert torch.allclose(out["plans_score"], ranked.values, atol=1e-4)
+    # partial plans: w = 1 / (2 σ²_r) with r steps to go ("every"), 0 before the last step ("final")
+    assert planner.search.distance_weight(0, T) == (0.5 / 4.0 if goal_term == "every" else 0.0)
+    assert planner.search.distance_weight(T - 1, T) == 0.5 / 0.25
+
+
+def test_calibrated_goal_variance_is_t_s_error_to_the_goal_and_travels_with_the_weights():
+    from ddn_rl.planners.calibration import calibrate_goal_variance
+
+    ddn = make_ddn()
+    g = torch.Generator().manual_seed(0)
+    batch = TensorDict({"observation": torch.randn(7, T, OBS, generator=g), "goal_observation": torch.randn(7, 1, OBS, generator=g).expand(7, T, OBS),
+                        "action": torch.randint(0, A, (7, T), generator=g)}, [7, T])
+    assert ddn.goal_variance_for(0) is None  # not calibrated
+    variance = calibrate_goal_variance(ddn, [batch[:3], batch[3:]])
+    with torch.no_grad():
+        x, goal = ddn.encode(batch["observation"][:, 0]), ddn.encode(batch["goal_observation"][:, 0])
+        for t in range(T):
+            x = ddn.transition(x, batch["action"][:, t])
+            assert float(variance[T - 1 - t]) == pytest.approx(float((x - goal).pow(2).mean()), rel=1e-5)
+    other = make_ddn(seed=5)
+    other.load_state_dict(ddn.state_dict())
+    assert other.goal_variance_for(0) == pytest.approx(float(variance[0]))
+    assert other.goal_variance_for(10) == pytest.approx(float(variance[T - 1]))  # beyond: the longest measured
+    state = {k: v for k, v in ddn.state_dict().items() if k != "goal_variance"}
+    other.load_state_dict(state)  # a checkpoint from before the calibration existed: uncalibrated
+    assert other.goal_variance_for(0) is None
+    with pytest.raises(PlanningInputError, match="score"):
+        BeamPlanner(ddn, T, score="probability")
 
 
 @pytest.mark.parametrize("cls", [BeamPlanner, QueuePlanner])

@@ -73,6 +73,10 @@ class DDNConfig:
         return dataclasses.asdict(self)
 
 
+#: remaining-step counts whose goal variance the network stores (longer horizons reuse the last one)
+MAX_CALIBRATED_STEPS = 16
+
+
 class DualDynamicsNetwork(nn.Module):
     """f, g, h, T and P of one DDN, with tensor-level helpers used by the loss and the planners.
 
@@ -106,6 +110,27 @@ class DualDynamicsNetwork(nn.Module):
             if cfg.use_conjugate_dynamics
             else None
         )
+        # T's per-dimension squared error to the goal with r steps still to go (index r), measured by
+        # ddn_rl.planners.calibration on validation windows; NaN = not calibrated. Saved with the weights.
+        self.register_buffer("goal_variance", torch.full((MAX_CALIBRATED_STEPS,), float("nan")))
+
+    def goal_variance_for(self, remaining: int) -> float | None:
+        """T's calibrated per-dimension goal variance with ``remaining`` steps to go (None: not calibrated)."""
+        values = self.goal_variance
+        index = min(int(remaining), values.numel() - 1)
+        value = float(values[index])
+        if value != value:  # NaN: this count was not measured; fall back to the nearest measured below it
+            measured = [i for i in range(index) if float(values[i]) == float(values[i])]
+            if not measured:
+                return None
+            value = float(values[measured[-1]])
+        return max(value, 1e-8)
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
+        key = prefix + "goal_variance"
+        if key not in state_dict:  # checkpoints written before the calibration existed: uncalibrated
+            state_dict = {**state_dict, key: torch.full_like(self.goal_variance, float("nan"))}
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs)
 
     @property
     def start_token(self) -> int:

@@ -59,6 +59,7 @@ Examples:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -71,7 +72,9 @@ from torchrl.objectives.common import LossModule
 from ddn_rl.modules.ddn import DualDynamicsNetwork
 
 ACTION_INPUTS = ("soft", "hard", "teacher")
-STATE_INPUTS = ("predicted", "observed")
+STATE_INPUTS = ("observed_after", "predicted", "observed_start")
+#: earlier name of ``"observed_start"`` (accepted, so older configs and checkpoints still load)
+STATE_INPUT_ALIASES = {"observed": "observed_start"}
 
 
 def latent_statistics(states: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -104,6 +107,27 @@ def latent_statistics(states: torch.Tensor) -> dict[str, torch.Tensor]:
         }
 
 
+def variance_covariance_penalty(states: torch.Tensor, target_std: float = 1.0) -> torch.Tensor:
+    """Anti-collapse penalty on a batch of latent states ``[N, L]`` (VICReg's variance and covariance terms).
+
+    ``mean_d relu(target_std − std_d) + Σ_{d≠e} cov_de² / L``: zero when every dimension spreads by at
+    least ``target_std`` across the batch and the dimensions are decorrelated; large for a collapsed f.
+
+    Examples:
+        >>> float(variance_covariance_penalty(torch.zeros(8, 4)))  # collapsed: every std is 0 -> 1 (x 1)
+        1.0
+        >>> bool(variance_covariance_penalty(3 * torch.randn(4096, 4)) < 0.05)
+        True
+    """
+    states = states.reshape(-1, states.shape[-1])
+    centred = states - states.mean(0)
+    n, dim = states.shape
+    std = (centred.pow(2).sum(0) / max(n - 1, 1) + 1e-4).sqrt()
+    cov = centred.t() @ centred / max(n - 1, 1)
+    off = cov - torch.diag(torch.diagonal(cov))
+    return F.relu(target_std - std).mean() + off.pow(2).sum() / dim
+
+
 class DDNLoss(LossModule):
     """``α·L_T + L_P`` on ``[B, T]`` window batches (see the module docstring).
 
@@ -116,8 +140,16 @@ class DDNLoss(LossModule):
         prior_weight: weight of P's cross-entropy (1).
         reconstruction_weight: weight of ``φ(h(g(a)), a)`` (1).
         action_input: ``"soft"`` | ``"hard"`` | ``"teacher"``: the action T receives.
-        state_input: ``"predicted"`` | ``"observed"``: the current state after the first step.
+        state_input: ``"observed_after"`` | ``"predicted"`` | ``"observed_start"``: the current state
+            of the steps after the first (module docstring).
         detach_target: stop the gradient through the target ``f(o_{t+1})`` of ``L_T``.
+        rollout_weight: weight of ``loss_rollout``, T's NLL along its own open-loop rollout from
+            ``x_0`` on the true actions over the whole horizon (0: off).
+        goal_contrast_weight: weight of ``loss_goal_contrast``, the plan-level contrast of T's
+            rollout end against the goal (0: off).
+        goal_contrast_negatives: negative plans per window for the goal contrast.
+        latent_reg_weight: weight of ``loss_latent_reg``, the variance/covariance penalty on encoded
+            states that keeps f from collapsing (0: off).
         diagnostics: compute the non-loss entries (accuracies, latent error and statistics).
     """
 
@@ -143,7 +175,10 @@ class DDNLoss(LossModule):
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
 
-    OPTIONS = ("alpha", "prior_weight", "reconstruction_weight", "action_input", "state_input", "detach_target", "diagnostics")
+    OPTIONS = (
+        "alpha", "prior_weight", "reconstruction_weight", "action_input", "state_input", "detach_target",
+        "rollout_weight", "goal_contrast_weight", "goal_contrast_negatives", "latent_reg_weight", "diagnostics",
+    )
 
     def __init__(
         self,
@@ -153,14 +188,28 @@ class DDNLoss(LossModule):
         prior_weight: float = 1.0,
         reconstruction_weight: float = 1.0,
         action_input: str = "hard",
-        state_input: str = "observed",
+        state_input: str = "observed_after",
         detach_target: bool = False,
+        rollout_weight: float = 0.0,
+        goal_contrast_weight: float = 0.0,
+        goal_contrast_negatives: int = 16,
+        latent_reg_weight: float = 0.0,
         diagnostics: bool = True,
     ) -> None:
         super().__init__()
-        for name, value in (("alpha", alpha), ("prior_weight", prior_weight), ("reconstruction_weight", reconstruction_weight)):
+        state_input = STATE_INPUT_ALIASES.get(state_input, state_input)
+        weights = {
+            "alpha": alpha, "prior_weight": prior_weight, "reconstruction_weight": reconstruction_weight,
+            "rollout_weight": rollout_weight, "goal_contrast_weight": goal_contrast_weight,
+            "latent_reg_weight": latent_reg_weight,
+        }
+        for name, value in weights.items():
             if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
                 raise ValueError(f"model.loss.{name}: must be a non-negative number, got {value!r}")
+            if not math.isfinite(value):
+                raise ValueError(f"model.loss.{name}: must be finite, got {value!r}")
+        if isinstance(goal_contrast_negatives, bool) or not isinstance(goal_contrast_negatives, int) or goal_contrast_negatives < 1:
+            raise ValueError(f"model.loss.goal_contrast_negatives: must be an integer >= 1, got {goal_contrast_negatives!r}")
         if action_input not in ACTION_INPUTS:
             raise ValueError(f"model.loss.action_input: {action_input!r} is not one of {list(ACTION_INPUTS)}")
         if state_input not in STATE_INPUTS:
@@ -175,6 +224,10 @@ class DDNLoss(LossModule):
         self.action_input = action_input
         self.state_input = state_input
         self.detach_target = detach_target
+        self.rollout_weight = float(rollout_weight)
+        self.goal_contrast_weight = float(goal_contrast_weight)
+        self.goal_contrast_negatives = int(goal_contrast_negatives)
+        self.latent_reg_weight = float(latent_reg_weight)
         self.diagnostics = diagnostics
 
     @classmethod
@@ -207,8 +260,14 @@ class DDNLoss(LossModule):
         keys = ["loss_action_reconstruction"]
         if self.ddn.forward_dynamics is not None:
             keys.insert(0, "loss_world_model")
+            if self.rollout_weight > 0:
+                keys.append("loss_rollout")
+            if self.goal_contrast_weight > 0:
+                keys.append("loss_goal_contrast")
         if self.ddn.conjugate_dynamics is not None:
             keys.insert(0, "loss_action_prior")
+        if self.latent_reg_weight > 0:
+            keys.append("loss_latent_reg")
         return keys
 
     @out_keys.setter
@@ -248,18 +307,55 @@ class DDNLoss(LossModule):
             probs = one_hot + probs - probs.detach()  # straight-through estimator
         return probs @ ddn.action_embedding.all_actions()
 
+    def _rollout(self, start: torch.Tensor, actions: torch.Tensor):
+        """T's open-loop rollout from ``start [N, L]`` on integer ``actions [N, T]``: predictions per step."""
+        world_model, state, preds = self.ddn.forward_dynamics, start, []
+        embedded = self.ddn.embed(actions)
+        for t in range(actions.shape[1]):
+            pred = world_model(state, embedded[:, t])
+            preds.append(pred)
+            state = pred.mean
+        return preds
+
+    def _rollout_nll(self, start: torch.Tensor, action: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+        """Mean NLL of ``f(o_{t+1})`` under T rolled out from ``x_0`` on the true actions (multi-step)."""
+        preds = self._rollout(start, action)
+        return torch.stack([p.nll(targets[:, t]) for t, p in enumerate(preds)], 1).mean()
+
+    def _goal_contrast(self, start: torch.Tensor, action: torch.Tensor, goal_state: torch.Tensor):
+        """Which plan reaches the goal: cross-entropy of the true plan among ``1 + K`` candidates.
+
+        Each candidate is scored by ``log N(x_g; x̂_T, I)`` = ``-½‖x̂_T − x_g‖²`` of T's open-loop rollout
+        end (the goal term the likelihood planner uses); the ``K`` negatives are the true plan with
+        one position replaced by another action (uniform position, uniform other action), i.e. the
+        near misses a search must tell apart. Returns ``(loss, accuracy of the true plan ranking first)``.
+        """
+        b, horizon = action.shape
+        k, num = self.goal_contrast_negatives, self.ddn.num_actions
+        negatives = action[:, None].repeat(1, k, 1)  # [B, K, T]
+        position = torch.randint(horizon, (b, k, 1), device=action.device)
+        shift = torch.randint(1, num, (b, k, 1), device=action.device)
+        replaced = (negatives.gather(-1, position) + shift) % num  # never the true action
+        negatives.scatter_(-1, position, replaced)
+        plans = torch.cat([action[:, None], negatives], 1)  # [B, 1 + K, T], the truth first
+        starts = start[:, None].expand(b, k + 1, start.shape[-1]).reshape(b * (k + 1), -1)
+        end = self._rollout(starts, plans.reshape(b * (k + 1), horizon))[-1].mean.view(b, k + 1, -1)
+        logits = -0.5 * (end - goal_state[:, None]).pow(2).sum(-1)  # [B, 1 + K]
+        target = torch.zeros(b, dtype=torch.long, device=action.device)
+        loss = F.cross_entropy(logits, target)
+        return loss, (logits.detach().argmax(-1) == 0).float().mean()
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Compute the loss entries and diagnostics of a ``[B, T]`` window batch."""
         obs, next_obs, goal, action, prev_action = self._inputs(tensordict)
         ddn = self.ddn
         world_model, prior = ddn.forward_dynamics, ddn.conjugate_dynamics
         horizon = action.shape[1]
-        observed = self.state_input == "observed"
 
         start = ddn.encode(obs[:, 0])
-        goal_state = ddn.encode(goal) if prior is not None else None
-        observed_states = ddn.encode(obs) if observed and horizon > 1 else None
-        targets = ddn.encode(next_obs) if world_model is not None else None
+        goal_state = ddn.encode(goal)
+        observed_start = ddn.encode(obs) if self.state_input == "observed_start" and horizon > 1 else None
+        targets = ddn.encode(next_obs) if (world_model is not None or self.state_input == "observed_after") else None
         if targets is not None and self.detach_target:
             targets = targets.detach()
         prev_emb = ddn.embed(prev_action) if prior is not None else None
@@ -267,7 +363,12 @@ class DDNLoss(LossModule):
         state, hidden = start, None
         logits_steps, nll_steps, pred_steps = [], [], []
         for t in range(horizon):
-            current = observed_states[:, t] if (observed_states is not None and t > 0) else state
+            if t == 0 or self.state_input == "predicted":
+                current = state
+            elif self.state_input == "observed_after":
+                current = targets[:, t - 1]  # f(o after step t-1): what T predicts and the planner feeds back
+            else:
+                current = observed_start[:, t]  # f(o at the start of step t): it already shows a_t
             logits = None
             if prior is not None:
                 p_state = current if world_model is not None else start  # w/o T: always the start state
@@ -286,6 +387,14 @@ class DDNLoss(LossModule):
         if world_model is not None:
             nll = torch.stack(nll_steps, 1).mean()
             out["loss_world_model"] = self.alpha * nll
+        if world_model is not None and self.rollout_weight > 0:
+            out["loss_rollout"] = self.rollout_weight * self._rollout_nll(start, action, targets)
+        if world_model is not None and self.goal_contrast_weight > 0:
+            contrast, contrast_acc = self._goal_contrast(start, action, goal_state)
+            out["loss_goal_contrast"] = self.goal_contrast_weight * contrast
+        if self.latent_reg_weight > 0:
+            encoded = [start, goal_state] + ([targets.flatten(0, 1)] if targets is not None else [])
+            out["loss_latent_reg"] = self.latent_reg_weight * variance_covariance_penalty(torch.cat(encoded))
         recon_logits = ddn.action_decoder(ddn.embed(action))
         out["loss_action_reconstruction"] = self.reconstruction_weight * F.cross_entropy(
             recon_logits.flatten(0, 1), action.flatten()
@@ -306,5 +415,7 @@ class DDNLoss(LossModule):
                     spread = 2.0 * targets.detach().flatten(0, 1).var(0).sum()  # E||y_i - y_j||^2, i != j
                     out["latent_error"] = err
                     out["latent_error_relative"] = err / spread.clamp_min(1e-12)
+                if world_model is not None and self.goal_contrast_weight > 0:
+                    out["goal_contrast_accuracy"] = contrast_acc
                 out.update(latent_statistics(start))
         return TensorDict(out, batch_size=[])

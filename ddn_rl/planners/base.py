@@ -40,6 +40,8 @@ class LatentMPCPlanner(MPCPlannerBase):
         prior_weight: float = 0.0,
         expansion: str = "topk",
         mode: str | None = None,
+        score: str = "distance",
+        goal_term: str = "every",
         action_key="action",
     ):
         horizon = positive_int("horizon", horizon)
@@ -47,7 +49,7 @@ class LatentMPCPlanner(MPCPlannerBase):
         expand_k = beam_width if expand_k is None else positive_int("expand_k", expand_k)
         if expansion not in EXPANSIONS:
             raise PlanningInputError(f"expansion: {expansion!r} is not one of {list(EXPANSIONS)}")
-        search = LatentSearch(ddn, mode=mode, prior_weight=prior_weight)
+        search = LatentSearch(ddn, mode=mode, prior_weight=prior_weight, score=score, goal_term=goal_term)
         super().__init__(env=LatentPlanningEnv(ddn, horizon), action_key=action_key)
         self.search = search
         self.horizon = horizon

@@ -63,6 +63,9 @@ class BeamPlanner(LatentMPCPlanner):
         expansion: ``"topk"`` (P's most likely actions) or ``"sample"`` (drawn from P, no repeats).
         mode: ``"ddn"``, ``"no_t"`` or ``"no_p"`` (default: what the model has), see
             :mod:`ddn_rl.planners.search`.
+        score: ``"distance"`` (the paper's) or ``"likelihood"`` (the plan's log-likelihood under DDN,
+            with T's calibrated goal variance), see :mod:`ddn_rl.planners.search`.
+        goal_term: ``"every"`` or ``"final"``: the likelihood score's goal term on partial plans.
         chunk_size: queries searched together; ``None``: all at once; ``"auto"`` (default):
             :data:`CPU_CHUNK_SIZE` on CPU (measured best here, in cache), :data:`CUDA_CHUNK_SIZE`
             on CUDA (enough work per kernel; not measured: no GPU was available).
@@ -81,11 +84,13 @@ class BeamPlanner(LatentMPCPlanner):
         prior_weight: float = 0.0,
         expansion: str = "topk",
         mode: str | None = None,
+        score: str = "distance",
+        goal_term: str = "every",
         chunk_size: int | str | None = "auto",
         workers: int | None = None,
         action_key="action",
     ):
-        super().__init__(ddn, horizon, beam_width, expand_k, prior_weight, expansion, mode, action_key)
+        super().__init__(ddn, horizon, beam_width, expand_k, prior_weight, expansion, mode, score, goal_term, action_key)
         if chunk_size is not None and chunk_size != "auto":
             try:
                 chunk_size = positive_int("chunk_size", chunk_size)
@@ -165,7 +170,9 @@ class BeamPlanner(LatentMPCPlanner):
             cand_actions, cand_log_prior = search.candidates(log_prior, k, self.expansion)  # [q, n, k]
             cand_cum = cum[:, :, None] + cand_log_prior
             # [q, n, k, L] in scratch memory (the successors, or their offsets to the goal), [q, n, k]
-            cand_values, scores, goal_relative = search.expand(ctx, state, cand_actions, goal[:, :, None], cand_cum)
+            cand_values, scores, goal_relative = search.expand(
+                ctx, state, cand_actions, goal[:, :, None], cand_cum, search.distance_weight(t, horizon)
+            )
             best, index = scores.reshape(q, -1).topk(min(self.beam_width, scores[0].numel()), dim=1)  # best first
             parent = torch.div(index, cand_actions.shape[-1], rounding_mode="floor")
             state = cand_values.reshape(q, -1, latent)[rows, index]

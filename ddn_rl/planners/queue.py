@@ -64,7 +64,7 @@ class QueuePlanner(LatentMPCPlanner):
     """Algorithm 1 as the paper states it: a priority queue over partial plans (module docstring).
 
     Args:
-        ddn, horizon, beam_width, expand_k, prior_weight, expansion, mode, action_key: as for
+        ddn, horizon, beam_width, expand_k, prior_weight, expansion, mode, score, goal_term, action_key: as for
             :class:`~ddn_rl.planners.BeamPlanner` (``beam_width`` is the queue bound ``η``).
         max_iterations: ``β``, the number of pops (default ``20 · horizon``, per planned horizon).
         epsilon: ``ε``, stop once a finished plan has ``||x_T - x_g||² < ε``.
@@ -82,12 +82,14 @@ class QueuePlanner(LatentMPCPlanner):
         prior_weight: float = 0.0,
         expansion: str = "topk",
         mode: str | None = None,
+        score: str = "distance",
+        goal_term: str = "every",
         max_iterations: int | None = None,
         epsilon: float = 1e-5,
         threads: int | None = 1,
         action_key="action",
     ):
-        super().__init__(ddn, horizon, beam_width, expand_k, prior_weight, expansion, mode, action_key)
+        super().__init__(ddn, horizon, beam_width, expand_k, prior_weight, expansion, mode, score, goal_term, action_key)
         self.threads = None if threads is None else positive_int("threads", threads)
         self._max_iterations = None if max_iterations is None else positive_int("max_iterations", max_iterations)
         epsilon = float(epsilon)
@@ -130,7 +132,7 @@ class QueuePlanner(LatentMPCPlanner):
             "root_hidden": None if roots[0] is None else torch.cat(roots),
         }
 
-    def _expand(self, ctx, node: _Node, goal: torch.Tensor):
+    def _expand(self, ctx, node: _Node, goal: torch.Tensor, horizon: int):
         """One node's children: P once for the node, T once for its ``k`` actions."""
         search = self.search
         prev = torch.tensor([node.action], device=goal.device)
@@ -138,7 +140,7 @@ class QueuePlanner(LatentMPCPlanner):
         actions, lp = search.candidates(log_prior, self.num_expanded, self.expansion)  # [1, k]
         states = search.successors(ctx, node.state[None], actions)[0]  # [k, L]
         cum = node.log_prob + lp[0]
-        scores = search.score(states, goal, cum)
+        scores = search.score(states, goal, cum, distance_weight=search.distance_weight(node.depth, horizon))
         return actions[0].tolist(), states, hidden, cum.tolist(), scores.tolist()
 
     def _search_one(self, ctx, start: SearchStart, i: int, horizon: int):
@@ -155,7 +157,7 @@ class QueuePlanner(LatentMPCPlanner):
             if not queue:
                 break
             _, _, node = heapq.heappop(queue)
-            actions, states, hidden, cums, scores = self._expand(ctx, node, goal)
+            actions, states, hidden, cums, scores = self._expand(ctx, node, goal, horizon)
             if node is root:
                 root_hidden = hidden
             done = node.depth + 1 == horizon
@@ -173,7 +175,7 @@ class QueuePlanner(LatentMPCPlanner):
             logger.debug("queue planner: no plan reached the horizon in %d pops; completing greedily", self.iterations_for(horizon))
             node = min(queue)[2] if queue else root
             while node.depth < horizon:
-                actions, states, hidden, cums, scores = self._expand(ctx, node, goal)
+                actions, states, hidden, cums, scores = self._expand(ctx, node, goal, horizon)
                 if node is root:
                     root_hidden = hidden
                 j = max(range(len(scores)), key=scores.__getitem__)

@@ -3,9 +3,15 @@
 A plan ``a_0 … a_{T-1}`` from a start ``x_0 = f(o_t)`` to a goal ``x_g = f(o_g)`` is scored, higher
 is better, by
 
-- ``mode="ddn"`` (full DDN): ``score = -||x_T - x_g||² + λ · Σ_t log P(a_t | x_t, a_{t-1}, x_g)`` with
-  ``x_{t+1} = T(x_t, g(a_t))``; partial plans are ranked by the same formula at their newest state,
-  so with ``λ = 0`` (the paper's ranking) the last step is ranked by the distance to the goal only;
+- ``mode="ddn"`` (full DDN): ``score = -w · ||x_T - x_g||² + λ · Σ_t log P(a_t | x_t, a_{t-1}, x_g)``
+  with ``x_{t+1} = T(x_t, g(a_t))``; partial plans are ranked by the same formula at their newest
+  state. ``score="distance"`` (the paper's ranking with ``λ = 0``): ``w = 1``.
+  ``score="likelihood"``: the plan's log-likelihood under DDN, ``λ Σ log P + log N(x_g; x_T, σ²_0 I)``
+  (``λ = 1`` is the likelihood), i.e. ``w = 1 / (2 σ²_r)`` where ``σ²_r`` is T's measured per-dimension
+  squared error to the goal with ``r`` steps still to go (:func:`~ddn_rl.planners.calibration.calibrate_goal_variance`,
+  stored in the network, ``ddn.goal_variance``); so how much the goal counts follows from T's error.
+  With ``goal_term="final"`` partial plans are ranked by ``λ Σ log P`` alone and the goal enters at
+  the last step; with ``"every"`` a partial plan with ``r`` steps to go is ranked with ``σ²_r``;
 - ``mode="no_t"`` (w/o T, no forward dynamics): ``score = Σ_t log P(a_t | x_0, a_{t-1}, x_g)`` — the
   state never moves, so P's state input stays the start state while its recurrent state and previous
   action advance;
@@ -49,7 +55,7 @@ from torch import nn
 from ddn_rl.envs.latent import all_finite, squared_distance
 from ddn_rl.modules.dynamics import ConjugateDynamics, ForwardDynamics
 
-__all__ = ["MODES", "EXPANSIONS", "LatentSearch", "PlanningInputError", "SearchStart", "resolve_mode"]
+__all__ = ["MODES", "EXPANSIONS", "SCORES", "GOAL_TERMS", "LatentSearch", "PlanningInputError", "SearchStart", "resolve_mode"]
 
 logger = logging.getLogger(__name__)
 
@@ -57,6 +63,10 @@ logger = logging.getLogger(__name__)
 MODES = ("ddn", "no_t", "no_p")
 #: how a beam chooses the actions it expands
 EXPANSIONS = ("topk", "sample")
+#: plan scores of the full model: the paper's distance, or the plan's likelihood under DDN
+SCORES = ("distance", "likelihood")
+#: where the likelihood score's goal term enters: every partial plan, or the final step only
+GOAL_TERMS = ("every", "final")
 
 
 class PlanningInputError(ValueError):
@@ -120,11 +130,20 @@ class LatentSearch:
         ddn: a :class:`~ddn_rl.modules.DualDynamicsNetwork`.
         mode: ``"ddn"``, ``"no_t"`` or ``"no_p"`` (default: from the model).
         prior_weight: ``λ`` of the ``ddn`` score (ignored, with a log message, by the ablations).
+        score: ``"distance"`` or ``"likelihood"`` (module docstring).
+        goal_term: ``"every"`` or ``"final"``: the likelihood score's goal term on partial plans.
     """
 
-    def __init__(self, ddn, mode: str | None = None, prior_weight: float = 0.0):
+    def __init__(self, ddn, mode: str | None = None, prior_weight: float = 0.0, score: str = "distance", goal_term: str = "every"):
         self.ddn = ddn
         self.mode = resolve_mode(ddn, mode)
+        if score not in SCORES:
+            raise PlanningInputError(f"score: {score!r} is not one of {list(SCORES)}")
+        if goal_term not in GOAL_TERMS:
+            raise PlanningInputError(f"goal_term: {goal_term!r} is not one of {list(GOAL_TERMS)}")
+        self.score_kind = score
+        self.goal_term = goal_term
+        self._warned_uncalibrated = False
         try:
             prior_weight = float(prior_weight)
         except (TypeError, ValueError):
@@ -170,6 +189,22 @@ class LatentSearch:
     @property
     def device(self) -> torch.device:
         return next(self.ddn.parameters()).device
+
+    def distance_weight(self, step: int, horizon: int) -> float:
+        """``w`` of ``-w ||x - x_g||²`` for a partial plan of ``step + 1`` actions out of ``horizon``."""
+        if self.score_kind == "distance" or self.mode == "no_p":
+            return 1.0
+        remaining = horizon - 1 - step
+        if self.goal_term == "final" and remaining > 0:
+            return 0.0
+        variance = self.ddn.goal_variance_for(remaining)
+        if variance is None:
+            if not self._warned_uncalibrated:
+                logger.warning("score='likelihood' on an uncalibrated model: T's goal variance taken as 1 "
+                               "(calibrate_goal_variance on validation windows sets it)")
+                self._warned_uncalibrated = True
+            variance = 1.0
+        return 0.5 / variance
 
     # inputs ------------------------------------------------------------------------------------
     def start(self, td) -> SearchStart:
@@ -370,7 +405,8 @@ class LatentSearch:
             mean = mean + state.unsqueeze(-2)
         return mean
 
-    def expand(self, ctx: SearchContext, state: torch.Tensor, actions: torch.Tensor, goal: torch.Tensor, cum_log_prior: torch.Tensor):
+    def expand(self, ctx: SearchContext, state: torch.Tensor, actions: torch.Tensor, goal: torch.Tensor, cum_log_prior: torch.Tensor,
+               distance_weight: float = 1.0):
         """Successors and plan scores of every (state, action) pair, in the context's scratch memory.
 
         ``state [..., L]``, ``actions [..., k]``, ``goal`` broadcastable to ``[..., k, L]``, ``cum_log_prior
@@ -389,7 +425,7 @@ class LatentSearch:
             or type(net[-1]) is not nn.Linear
         ):
             states = self.successors(ctx, state, actions, reuse=True)
-            return states, self.score(states, goal, cum_log_prior, ctx), False
+            return states, self.score(states, goal, cum_log_prior, ctx, distance_weight), False
         latent = self.ddn.latent_dim
         last = net[-1]
         out = self._layers(ctx, state, actions, net[1:-1], reuse=True)
@@ -398,24 +434,31 @@ class LatentSearch:
             offset = offset + state.unsqueeze(-2)
         values = torch.mm(out, last.weight[:latent].t(), out=ctx.buffer("T_last", (out.shape[0], latent), state))
         values = values.view(*actions.shape, latent).add_(offset)  # x' - x_g
-        scores = torch.linalg.vector_norm(values, dim=-1).square_().neg_()
-        if self.prior_weight != 0.0:
-            scores = scores + self.prior_weight * cum_log_prior
+        scores = self._combine(torch.linalg.vector_norm(values, dim=-1).square_(), cum_log_prior, distance_weight)
         return values, scores, True
 
-    def score(self, state: torch.Tensor, goal: torch.Tensor, cum_log_prior: torch.Tensor, ctx: SearchContext | None = None) -> torch.Tensor:
+    def _combine(self, sq_distance: torch.Tensor, cum_log_prior: torch.Tensor, distance_weight: float) -> torch.Tensor:
+        """``-w · sq_distance + λ · Σ log P`` (``sq_distance`` is overwritten)."""
+        if distance_weight == 0.0:
+            return self.prior_weight * cum_log_prior
+        score = sq_distance.mul_(-distance_weight)
+        if self.prior_weight != 0.0:
+            score = score + self.prior_weight * cum_log_prior
+        return score
+
+    def score(self, state: torch.Tensor, goal: torch.Tensor, cum_log_prior: torch.Tensor, ctx: SearchContext | None = None,
+              distance_weight: float = 1.0) -> torch.Tensor:
         """The plan score (higher is better) of nodes whose newest state is ``state``.
 
-        With a context, ``state - goal`` is formed in its scratch memory.
+        ``distance_weight`` is :meth:`distance_weight` of the nodes' step. With a context,
+        ``state - goal`` is formed in its scratch memory.
         """
         if self.mode == "no_t":
             return cum_log_prior
         if ctx is None:
-            score = -squared_distance(state, goal)
+            sq = squared_distance(state, goal)
         else:
             shape = torch.broadcast_shapes(state.shape, goal.shape)
             diff = torch.sub(state, goal, out=ctx.buffer("difference", tuple(shape), state))
-            score = torch.linalg.vector_norm(diff, dim=-1).square_().neg_()
-        if self.prior_weight != 0.0:
-            score = score + self.prior_weight * cum_log_prior
-        return score
+            sq = torch.linalg.vector_norm(diff, dim=-1).square_()
+        return self._combine(sq, cum_log_prior, distance_weight)

@@ -109,6 +109,18 @@ class DDNSystem(PlanningSystem):
     def forward(self, batch):
         return self.loss(batch)
 
+    def calibrate(self, data, batch_size: int = 1024):
+        """Measure T's goal variance on ``data`` (validation windows) for the likelihood plan score.
+
+        Called by the training loop before each validation; the result is saved with the weights.
+        Returns the variances per step to go, or None for a model without T.
+        """
+        if self.ddn.forward_dynamics is None:
+            return None
+        from ddn_rl.planners.calibration import calibrate_goal_variance
+
+        return calibrate_goal_variance(self.ddn, data.iter_windows(batch_size))
+
     # planning --------------------------------------------------------------------------------
     def planner(self, horizon: int | None = None):
         """The planner for ``horizon`` (default: the system's), built by ``build_planner`` once per

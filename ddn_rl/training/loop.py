@@ -467,6 +467,8 @@ def train_system(
         validated = val_data is not None and ((epoch + 1) % cfg["val_every"] == 0 or epoch + 1 == epochs)
         if validated:
             t1 = time.perf_counter()
+            if hasattr(system, "calibrate"):  # e.g. T's goal variance for DDN's likelihood score
+                system.calibrate(val_data, cfg["val_batch_size"])
             last_val = evaluate_windows(system, val_data, cfg["val_batch_size"])
             record["time/val_s"] = time.perf_counter() - t1
             record.update(flatten_metrics(last_val, prefix="val/"))
