@@ -13,7 +13,7 @@ frames: null              # custom only: seconds per observation
 anchor: null              # custom only: inside | center | outside
 reduce: null              # custom only: mean | max (3200-d) | concat (3200 * frames)
 short_video: drop         # a video with fewer than T steps: drop | pad (repeat its first step, PDPP)
-features: standin         # standin (seeded renderer, docs/standin_features.md) | real
+features: standin         # standin (seeded renderer, docs/standin_features.md) | real | standin_v2 (object-state renderer)
 features_root: null       # real: the folder that holds crosstask_features/<vid>.npy
 standin_seed: 0           # seed of the stand-in renderer
 missing_features: error   # a video without a feature file: error | skip (counted in the report)

@@ -108,7 +108,7 @@ _CHOICES = {
     "anchor": ("inside", "center", "outside"),
     "reduce": ("mean", "concat", "max"),
     "short_video": ("drop", "pad"),
-    "features": ("standin", "real"),
+    "features": ("standin", "real", "standin_v2"),
     "missing_features": ("error", "skip"),
 }
 #: Keys of a ``data:`` mapping that are not curation options (read by the dataset, ignored here).
@@ -133,9 +133,10 @@ class CurationConfig:
         frames, anchor, reduce: the window of ``'custom'`` (must be unset for a preset).
         short_video: a video with fewer than ``T`` steps is ``'drop'``-ped or ``'pad'``-ded by
             repeating its first step (PDPP).
-        features: ``'standin'`` (the seeded renderer) or ``'real'`` (``<features_root>/crosstask_features``).
+        features: ``'standin'`` (the seeded renderer), ``'real'`` (``<features_root>/crosstask_features``)
+            or ``'standin_v2'`` (the object-state renderer, ``ddn_rl.data.standin_v2``).
         features_root: root of the real features (required for ``features='real'``).
-        standin_seed: seed of the stand-in renderer.
+        standin_seed: seed of the stand-in renderer (v1 or v2).
         missing_features: a video without a feature file is an ``'error'`` or is ``'skip'``-ped (reported).
         keep_frames: also store the un-reduced frames as ``observation_frames`` ``[frames, 3200]``.
         video_fraction: keep this share of each task's videos (a fixed, nested subset; benchmarks).
@@ -262,7 +263,7 @@ class CurationConfig:
         opts.pop("annotations_root")  # the release enters the key through its content fingerprint
         opts.pop("features_root")  # the real source enters through its fingerprint
         if self.features == "real":
-            opts.pop("standin_seed")
+            opts.pop("standin_seed")  # both stand-in renderers keep it (and add version + parameter digest)
         return opts
 
 

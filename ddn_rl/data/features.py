@@ -49,7 +49,7 @@ class MissingFeaturesError(FeatureError, FileNotFoundError):
 
 
 class FeatureSource(abc.ABC):
-    """Per-second features of annotated videos. ``name`` is ``'real'`` or ``'standin'``."""
+    """Per-second features of annotated videos. ``name`` is ``'real'``, ``'standin'`` or ``'standin_v2'``."""
 
     name: str = ""
 
@@ -157,6 +157,10 @@ def make_feature_source(config, release: CrossTaskRelease) -> FeatureSource:
     """The feature source a :class:`~ddn_rl.data.curation.CurationConfig` asks for."""
     if config.features == "real":
         return NpyFeatureSource(config.features_root)
+    if config.features == "standin_v2":
+        from .standin_v2 import StandinV2FeatureSource
+
+        return StandinV2FeatureSource(release.tasks, release.videos, seed=config.standin_seed)
     from .standin import StandinFeatureSource
 
     return StandinFeatureSource(release.tasks, seed=config.standin_seed)
