@@ -1,22 +1,36 @@
-"""Uncertainty of the headline numbers: percentile-bootstrap intervals over test windows, and
-Student-t intervals over training seeds.
+"""Uncertainty of the headline numbers: percentile-bootstrap intervals over test **videos** (or
+windows), and intervals over training seeds that include test-sampling error.
 
-- :func:`bootstrap_interval` resamples per-window values with replacement (``n_resamples`` draws of N
-  windows each, as one ``[n_resamples, N]`` index matrix, processed in memory-bounded chunks) and
-  returns the ``(1 - confidence)/2`` and ``(1 + confidence)/2`` quantiles of the statistic — the
-  percentile bootstrap.
-- :func:`bootstrap_metrics` does this for planning metrics, resampling *windows* with the same index
-  matrix for every metric (paired). For mean accuracy the per-window value is the window's accuracy;
-  with T fixed, the mean of these equals the accuracy over all N·T positions. Metrics that are not a
-  mean over windows (``mean_accuracy/macro_precision``, ``miou/batch``) are recomputed on each
-  resample (a Python loop over resamples; slower but exact).
+- :func:`bootstrap_interval` resamples per-window values with replacement and returns the
+  ``(1 - confidence)/2`` and ``(1 + confidence)/2`` quantiles of the statistic — the percentile
+  bootstrap. With ``groups`` (one label per window, e.g. its video id) it resamples **groups**: each
+  resample draws as many videos as there are, with replacement, and keeps all windows of every drawn
+  video (the cluster bootstrap). Windows of one video overlap and share the video's difficulty, so
+  resampling windows i.i.d. understates the error (on simulated per-video effects a 90 % window
+  interval covers the truth far less often than 90 %; ``docs/metrics.md``). For the mean, a resample's
+  value is ``Σ_v sum_v / Σ_v n_v`` over the drawn videos, computed from per-video sums and counts as one
+  ``[n_resamples, V]`` index matrix (in memory-bounded chunks, no loop over resamples).
+- :func:`bootstrap_metrics` does this for planning metrics with the same resamples for every metric
+  (paired). For mean accuracy the per-window value is the window's accuracy; with T fixed, the mean of
+  these equals the accuracy over all N·T positions. Metrics that are not a mean over windows
+  (``mean_accuracy/macro_precision``, ``miou/batch``) are recomputed on each resample (a Python loop
+  over resamples; slower but exact).
+- :func:`seed_video_interval` is the interval of a mean over training seeds that are all scored on the
+  same test windows: ``mean ± t_{(1+c)/2, df} · √(s²_seed / S + v_video)``, with ``s²_seed`` the variance
+  of the S per-seed values, ``v_video`` the cluster-bootstrap variance (over videos) of the seed-averaged
+  value and ``df`` the Welch–Satterthwaite degrees of freedom of the two parts (``S - 1`` and ``V - 1``).
+  It covers both the training-seed spread and the test-sampling error; a system without seed spread
+  (retrieval) gets the width of its test-sampling error, not zero.
 - :func:`aggregate_over_seeds` summarises one number per training seed as its mean and a Student-t
-  interval ``mean ± t_{(1+c)/2, n-1} · s / √n`` (``method="t"``, default: with 3–5 seeds a percentile
-  interval would just be the min and max), or the percentile interval over seeds (``"percentile"``).
+  interval ``mean ± t_{(1+c)/2, n-1} · s / √n`` (``method="t"``: seed spread only, no test-sampling
+  error), or the percentile interval over seeds (``"percentile"``).
 
 Examples:
     >>> low, high = bootstrap_interval([0.0, 1.0] * 50, n_resamples=200)
     >>> 0.35 < low < 0.5 < high < 0.65
+    True
+    >>> low, high = bootstrap_interval([0.0, 0.0, 1.0, 1.0] * 25, groups=np.arange(100) // 2, n_resamples=200)
+    >>> 0.3 < low < 0.5 < high < 0.7  # 50 videos of two identical windows: wider than over 100 windows
     True
 """
 
@@ -35,7 +49,24 @@ from ddn_rl.metrics.planning import (
     planning_metric,
 )
 
-__all__ = ["bootstrap_interval", "bootstrap_metrics", "aggregate_over_seeds", "student_t_quantile"]
+__all__ = [
+    "INTERVAL_METHODS",
+    "bootstrap_interval",
+    "bootstrap_metrics",
+    "seed_video_interval",
+    "aggregate_over_seeds",
+    "student_t_quantile",
+    "group_index",
+]
+
+#: One-line descriptions of the interval methods, as written into tables and results.json.
+INTERVAL_METHODS = {
+    "videos": "percentile bootstrap over test videos (all windows of a resampled video together)",
+    "windows": "percentile bootstrap over test windows (i.i.d.; understates the error: windows of a video are correlated)",
+    "seeds+videos": "t-interval over training seeds with the test-sampling error added "
+                    "(mean ± t_df √(s²_seed/S + bootstrap variance over videos), Welch–Satterthwaite df)",
+    "seeds": "Student-t interval over training seeds only (no test-sampling error)",
+}
 
 # at most this many resampled values are held in memory at once
 _MAX_ELEMENTS = 1 << 23
@@ -85,16 +116,81 @@ def _apply_statistic(statistic: Callable, x: np.ndarray) -> np.ndarray:
     return np.array([statistic(row) for row in x], dtype=np.float64)
 
 
+def group_index(groups: Any, n: int) -> tuple[np.ndarray, int]:
+    """``(codes [n], V)``: each window's group (video) as ``0 … V-1`` in order of first appearance.
+
+    Examples:
+        >>> codes, v = group_index(["b", "b", "a", "c", "a"], 5)
+        >>> codes.tolist(), v
+        ([0, 0, 1, 2, 1], 3)
+    """
+    if hasattr(groups, "detach") and hasattr(groups, "cpu"):
+        groups = groups.detach().cpu().numpy()
+    g = np.asarray(groups)
+    if g.ndim != 1 or g.shape[0] != n:
+        raise ValueError(f"groups must be 1-D with one label per window ({n}), got shape {g.shape}")
+    _, first, inverse = np.unique(g, return_index=True, return_inverse=True)
+    rank = np.empty(first.size, dtype=np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(first.size)
+    return rank[inverse.reshape(-1)], int(first.size)
+
+
+class _Resampler:
+    """Draws resamples of windows (``groups=None``) or of whole groups, and means over them."""
+
+    def __init__(self, n: int, groups: Any = None):
+        self.n = n
+        if groups is None:
+            self.codes, self.units = None, n
+            self.counts = None
+        else:
+            self.codes, self.units = group_index(groups, n)
+            self.counts = np.bincount(self.codes, minlength=self.units).astype(np.float64)
+            self.order = np.argsort(self.codes, kind="stable")
+            self.starts = np.concatenate([[0], np.cumsum(self.counts[:-1])]).astype(np.int64)
+
+    def chunks(self, n_resamples: int, seed: int, width: int = 1):
+        """Yield ``(start, idx)``: ``idx`` an ``[m, units]`` block of the resampled units."""
+        rows = max(1, _MAX_ELEMENTS // (self.units * max(1, width)))
+        yield from _resample_indices(self.units, n_resamples, seed, rows)
+
+    def unit_sums(self, table: np.ndarray) -> np.ndarray:
+        """``table [M, N]`` of per-window values -> per-unit sums ``[M, units]``."""
+        if self.codes is None:
+            return table
+        out = np.zeros((table.shape[0], self.units))
+        for j in range(table.shape[0]):
+            out[j] = np.bincount(self.codes, weights=table[j], minlength=self.units)
+        return out
+
+    def means(self, sums: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """Resampled means ``[M, m]`` from per-unit sums ``[M, units]`` and drawn units ``idx [m, units]``."""
+        if self.codes is None:
+            return sums[:, idx].mean(axis=2)
+        return sums[:, idx].sum(axis=2) / self.counts[idx].sum(axis=1)
+
+    def windows(self, row: np.ndarray) -> np.ndarray:
+        """The window indices of one resample (all windows of every drawn group)."""
+        if self.codes is None:
+            return row
+        n = self.counts[row].astype(np.int64)
+        offsets = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+        return self.order[np.repeat(self.starts[row], n) + offsets]
+
+
 def bootstrap_interval(
     per_sample_values: Any,
     statistic: Callable = np.mean,
     confidence: float = 0.9,
     n_resamples: int = 1000,
     seed: int = 0,
+    groups: Any = None,
 ) -> tuple[float, float]:
-    """Percentile-bootstrap interval ``(low, high)`` of ``statistic`` over resampled windows.
+    """Percentile-bootstrap interval ``(low, high)`` of ``statistic`` over resampled windows or videos.
 
-    ``statistic`` is called as ``statistic(x, axis=-1)`` on a ``[m, N]`` block of resamples (numpy
+    ``groups`` (one label per window, e.g. the video id): resample whole groups — each resample draws
+    ``V`` groups with replacement and keeps all their windows (``None``: windows i.i.d.). ``statistic``
+    is called as ``statistic(x, axis=-1)`` on a ``[m, N]`` block of resamples (numpy
     reductions such as ``np.mean``, ``np.median`` do this); one that does not accept ``axis`` is called
     per resample. Deterministic for a given ``seed``.
 
@@ -109,8 +205,17 @@ def bootstrap_interval(
     c = _check_confidence(confidence)
     r = _check_resamples(n_resamples)
     stats = np.empty(r)
-    for start, idx in _resample_indices(v.size, r, seed, max(1, _MAX_ELEMENTS // v.size)):
-        stats[start : start + len(idx)] = _apply_statistic(statistic, v[idx])
+    if groups is None:
+        for start, idx in _resample_indices(v.size, r, seed, max(1, _MAX_ELEMENTS // v.size)):
+            stats[start : start + len(idx)] = _apply_statistic(statistic, v[idx])
+    else:
+        res = _Resampler(v.size, groups)
+        sums = res.unit_sums(v[None]) if statistic is np.mean else None
+        for start, idx in res.chunks(r, seed):
+            if sums is not None:
+                stats[start : start + len(idx)] = res.means(sums, idx)[0]
+            else:
+                stats[start : start + len(idx)] = [float(statistic(v[res.windows(row)])) for row in idx]
     low, high = np.quantile(stats, [(1 - c) / 2, (1 + c) / 2])
     return float(low), float(high)
 
@@ -124,11 +229,13 @@ def bootstrap_metrics(
     seed: int = 0,
     batch_size: int | None = None,
     id_offset: int = 0,
+    groups: Any = None,
 ) -> dict[str, tuple[float, float, float]]:
     """``{metric: (value, low, high)}``: the value on all windows and its percentile-bootstrap interval.
 
     ``metrics`` are keys of :data:`~ddn_rl.metrics.planning.PLANNING_METRIC_KEYS`. All metrics use the
-    same resampled windows (the same seed gives the same resamples whatever ``metrics`` holds).
+    same resamples (the same seed gives the same resamples whatever ``metrics`` holds). ``groups`` (one
+    label per window, e.g. its video id) resamples whole videos, as :func:`bootstrap_interval` does.
 
     Examples:
         >>> pred = [[1, 2, 3]] * 30 + [[3, 2, 1]] * 10
@@ -151,16 +258,18 @@ def bootstrap_metrics(
     per_window = per_sample_metrics(p, g, id_offset=id_offset)
     table = np.stack([per_window[m] for m in decomposable]) if decomposable else np.zeros((0, n))
     stats = {m: np.empty(r) for m in metrics}
-    rows_per_chunk = max(1, _MAX_ELEMENTS // (n * max(1, len(decomposable))))
-    for start, idx in _resample_indices(n, r, seed, rows_per_chunk):
+    res = _Resampler(n, groups)
+    sums = res.unit_sums(table)
+    for start, idx in res.chunks(r, seed, width=len(decomposable)):
         stop = start + len(idx)
         if decomposable:
-            means = table[:, idx].mean(axis=2)  # [metrics, m]
+            means = res.means(sums, idx)  # [metrics, m]
             for j, m in enumerate(decomposable):
                 stats[m][start:stop] = means[j]
         for m in others:
+            rows = [res.windows(row) for row in idx]
             stats[m][start:stop] = [
-                planning_metric(m, p[row], g[row], batch_size=batch_size, id_offset=id_offset) for row in idx
+                planning_metric(m, p[w], g[w], batch_size=batch_size, id_offset=id_offset) for w in rows
             ]
     out = {}
     for m in metrics:
@@ -235,6 +344,62 @@ def student_t_quantile(p: float, df: float) -> float:
     return 0.5 * (lo + hi)
 
 
+def seed_video_interval(
+    per_seed_values: Any,
+    groups: Any = None,
+    confidence: float = 0.9,
+    n_resamples: int = 1000,
+    seed: int = 0,
+) -> tuple[float, float, float]:
+    """``(mean, low, high)`` of a metric averaged over training seeds, all scored on the same windows.
+
+    ``per_seed_values [S, N]``: the per-window values of each seed (row s = seed s, the same N windows in
+    the same order); ``groups [N]``: each window's video (``None``: windows). The interval is
+    ``mean ± t_{(1+c)/2, df} · √(s²/S + v)`` with ``s²`` the sample variance of the S per-seed means
+    (training-seed spread), ``v`` the variance of the seed-averaged mean over ``n_resamples``
+    cluster-bootstrap resamples of videos (test-sampling error, the same resamples for every seed:
+    the seeds share one test set) and ``df`` the Welch–Satterthwaite combination of ``S - 1`` and
+    ``V - 1`` degrees of freedom. With one seed it is ``mean ± t_{V-1} · √v`` (the video bootstrap's
+    variance). On simulated seed and video effects (3 seeds, 80 videos) it covered 91 % at 90 % nominal
+    without seed spread and 86 % with strong seed spread (``tests/test_intervals.py``), where the
+    t-interval over seeds alone covered 69 % / 86 % and a two-level percentile bootstrap (seeds, then
+    videos) 94 % / 78 %.
+
+    Examples:
+        >>> v = np.array([[1.0, 0.0, 1.0, 0.0] * 10, [1.0, 0.0, 0.0, 0.0] * 10])
+        >>> mean, low, high = seed_video_interval(v, groups=np.arange(40) // 2, n_resamples=200)
+        >>> round(mean, 3), low < mean < high
+        (0.375, True)
+    """
+    c = _check_confidence(confidence)
+    r = _check_resamples(n_resamples)
+    if hasattr(per_seed_values, "detach") and hasattr(per_seed_values, "cpu"):
+        per_seed_values = per_seed_values.detach().cpu().numpy()
+    x = np.asarray(per_seed_values, dtype=np.float64)
+    if x.ndim != 2 or x.size == 0:
+        raise ValueError(f"per_seed_values must be [seeds, windows], got shape {x.shape}")
+    if not np.isfinite(x).all():
+        raise ValueError("per_seed_values contains NaN or infinite values")
+    S, n = x.shape
+    res = _Resampler(n, groups)
+    pooled = res.unit_sums(x.mean(axis=0, keepdims=True))
+    boot = np.empty(r)
+    for start, idx in res.chunks(r, seed):
+        boot[start : start + len(idx)] = res.means(pooled, idx)[0]
+    v_video = float(boot.var(ddof=1)) if r > 1 else 0.0
+    seed_means = x.mean(axis=1)
+    mean = float(seed_means.mean())
+    a = float(seed_means.var(ddof=1)) / S if S > 1 else 0.0
+    var = a + v_video
+    if var <= 0.0:
+        return mean, mean, mean
+    df_video = max(res.units - 1, 1)
+    terms = (a * a / (S - 1) if S > 1 else 0.0) + v_video * v_video / df_video
+    df = var * var / terms
+    half = student_t_quantile((1 + c) / 2, df) * math.sqrt(var)
+    return mean, mean - half, mean + half
+
+
 def aggregate_over_seeds(
     results: Sequence[Mapping[str, Any]], confidence: float = 0.9, method: str = "t"
 ) -> dict[str, tuple[float, float, float]]:
@@ -243,7 +408,8 @@ def aggregate_over_seeds(
     A value may be a float or a ``(value, low, high)`` tuple (e.g. from :func:`bootstrap_metrics`), of
     which the value is used. Every dict must have the same keys. ``method="t"``: Student-t interval of
     the mean over seeds (sample std, ``n - 1`` degrees of freedom); ``"percentile"``: the quantiles of
-    the per-seed values. With a single seed the bounds are NaN.
+    the per-seed values. With a single seed the bounds are NaN. Neither includes test-sampling error (a
+    deterministic system gets zero width); :func:`seed_video_interval` does.
 
     Examples:
         >>> agg = aggregate_over_seeds([{"sr": 0.10}, {"sr": 0.12}, {"sr": 0.14}])
