@@ -63,6 +63,7 @@ SYSTEM_LABELS = {
     "ddn_no_p": "DDN w/o P",
     "ddn_no_t": "DDN w/o T",
     "ddn": "DDN",
+    "ddn_paper": "DDN (paper's score)",
     "visual_ordering": "Visual Ordering",
     "causal_infogan": "Causal InfoGAN",
 }
@@ -304,7 +305,7 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
         sources = sorted({d["feature_source"] for d in data_info.values()})
         header = (
             f"Command: `{shlex.join(['python', *sys.argv])}`. "
-            f"Features: {', '.join(sources)} ({'stand-in renderer, NOT the real CrossTask features' if 'standin' in sources else 'real'}). "
+            f"Features: {', '.join(sources)} ({'stand-in renderer, NOT the real CrossTask features' if any(s.startswith('standin') for s in sources) else 'real'}). "
             f"Seeds {seeds}; cells: mean over seeds [{int(round(100 * confidence))}% t-interval over seeds, clipped to the metric's range]; "
             f"SR, mAcc, mIoU, pairwise accuracy in %, Hamming distance in clips. Total time {elapsed / 60:.1f} min."
         )

@@ -157,8 +157,8 @@ def run(cfg: DictConfig) -> Path:
     variants = {name: {k: m[k] for k in m if k not in HEADLINE}}
     level = int(round(100 * float(cfg.confidence)))
     print(f"\n{cfg.split} split: {outcome.gt.shape[0]} windows, planned in {plan_s:.2f} s on {device}")
-    if data.feature_source == "standin":
-        print("features: STAND-IN (seeded renderer over the real CrossTask annotations). These numbers measure the\n"
+    if data.feature_source.startswith("standin"):
+        print(f"features: STAND-IN ({data.feature_source}: seeded renderer over the real CrossTask annotations). These numbers measure the\n"
               "pipeline on synthetic features; they are not comparable with the paper's numbers on real features.")
     else:
         print("features: real CrossTask features")

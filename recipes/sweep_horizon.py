@@ -67,7 +67,7 @@ def run(cfg: DictConfig) -> Path:
                 curves[name][horizon] = {k: (m[k], *iv[k]) for k in METRICS}
                 log_scalars(logger, {f"T{horizon}/{name}/{k}": m[k] for k in METRICS})
                 print(f"T={horizon} {name}: " + "  ".join(f"{k} {100 * m[k]:.2f}" for k in METRICS))
-        title = f"{'stand-in' if feature_source == 'standin' else 'real'} CrossTask features"
+        title = f"{'stand-in (' + feature_source + ')' if feature_source.startswith('standin') else 'real'} CrossTask features"
         plot = plot_metric_vs_horizon(curves, run_dir / "horizon_sweep.png", metrics=METRICS, title=title)
         tables = [f"## T = {h}\n\n" + metrics_table({s: curves[s][h] for s in systems}, metrics=METRICS) for h in horizons]
         md = atomic_write_text(run_dir / "horizon_sweep.md", f"# Horizon sweep ({title})\n\n" + "\n\n".join(tables) + "\n")

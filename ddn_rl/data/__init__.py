@@ -4,7 +4,7 @@ Importing ``ddn_rl.data`` is cheap (numpy only); the torch/torchrl parts load on
 
 * :mod:`~ddn_rl.data.annotations` — ``load_crosstask(root=None)`` -> ``CrossTaskRelease``
 * :mod:`~ddn_rl.data.features` — ``FeatureSource``, ``NpyFeatureSource`` (real ``.npy`` features)
-* :mod:`~ddn_rl.data.standin` — ``StandinFeatureSource`` (the seeded stand-in renderer)
+* :mod:`~ddn_rl.data.standin` — ``StandinFeatureSource`` (the seeded stand-in renderer, v1); :mod:`~ddn_rl.data.standin_v2` — ``StandinV2FeatureSource`` (v2: persistent object states, preconditions)
 * :mod:`~ddn_rl.data.curation` — ``CurationConfig`` (every protocol option), ``curate``, ``format_report``
 * :mod:`~ddn_rl.data.dataset` — ``CrossTaskPlanning`` (a ``BaseDatasetExperienceReplay``, registered
   as ``"crosstask"``), ``ensure_curated``
@@ -37,6 +37,7 @@ _LAZY = {
     "FeatureError": "features",
     "MissingFeaturesError": "features",
     "StandinFeatureSource": "standin",
+    "StandinV2FeatureSource": "standin_v2",
     "CurationConfig": "curation",
     "ConfigError": "curation",
     "curate": "curation",
