@@ -70,16 +70,28 @@ class Task:
 
 @dataclass(frozen=True)
 class VideoAnnotation:
-    """The step segments of one video, sorted by start time (ties by end, then step)."""
+    """The step segments of one video, sorted by start time (ties by end, then step).
+
+    ``file_order``: the positions in ``segments`` of the annotation file's rows, in file order (``None``:
+    the file lists them sorted). Some files hold two annotation passes back to back, which sorting
+    interleaves; PDPP and SCHEMA read the rows in file order (``segments_in("file")``).
+    """
 
     task: str
     vid: str
     segments: tuple[Segment, ...]
+    file_order: tuple[int, ...] | None = None
 
     @property
     def steps(self) -> tuple[int, ...]:
         """The 1-based step numbers in time order."""
         return tuple(s.step for s in self.segments)
+
+    def segments_in(self, order: str = "time") -> tuple[Segment, ...]:
+        """The segments sorted by ``"time"`` or in the annotation file's row order (``"file"``)."""
+        if order == "file" and self.file_order is not None:
+            return tuple(self.segments[i] for i in self.file_order)
+        return self.segments
 
 
 @dataclass
@@ -125,6 +137,14 @@ class CrossTaskRelease:
         if both:
             raise AnnotationError(f"{path}: {len(both)} videos are in both train and test, e.g. {sorted(both)[0]}")
         return lists
+
+    def order_fingerprint(self) -> str:
+        """A hash of the annotation files' row orders (part of the cache key of ``segment_order='file'``)."""
+        h = hashlib.sha256()
+        for v in self.videos:
+            if v.file_order is not None:
+                h.update(f"{v.task}|{v.vid}|{','.join(map(str, v.file_order))}\n".encode())
+        return h.hexdigest()[:16]
 
     def fingerprint(self) -> str:
         """A hash of everything curation reads from the release (tasks, segments, action map, splits)."""
@@ -206,6 +226,24 @@ def parse_video_list(path: Path) -> list[tuple[str, str, str]]:
 
 def parse_annotation(path: Path, task: Task) -> tuple[Segment, ...]:
     """Parse one ``annotations/<task>_<vid>.csv`` (rows ``step,start,end``), checked against ``task``."""
+    return _sorted_with_order(_parse_rows(path, task))[0]
+
+
+def _sorted_with_order(segments: list[Segment]) -> tuple[tuple[Segment, ...], tuple[int, ...] | None]:
+    """The segments sorted by (start, end, step), and the sorted positions of the file's rows (None: already sorted)."""
+    keys = [(seg.start, seg.end, seg.step) for seg in segments]
+    if all(a <= b for a, b in zip(keys, keys[1:])):
+        return tuple(segments), None
+    rank = sorted(range(len(segments)), key=keys.__getitem__)
+    position = [0] * len(rank)
+    for k, i in enumerate(rank):
+        position[i] = k
+    order = None if rank == list(range(len(rank))) else tuple(position)
+    return tuple(segments[i] for i in rank), order
+
+
+def _parse_rows(path: Path, task: Task) -> list[Segment]:
+    """The segments of one annotation file in file order (every row checked)."""
     path = Path(path)
     segments = []
     with path.open(newline="") as fh:
@@ -231,8 +269,7 @@ def parse_annotation(path: Path, task: Task) -> tuple[Segment, ...]:
             segments.append(Segment(step, start, end))
     if not segments:
         raise AnnotationError(f"{path}: no segments")
-    segments.sort(key=lambda s: (s.start, s.end, s.step))
-    return tuple(segments)
+    return segments
 
 
 def load_crosstask(root: str | Path | None = None) -> CrossTaskRelease:
@@ -262,7 +299,7 @@ def load_crosstask(root: str | Path | None = None) -> CrossTaskRelease:
             raise AnnotationError(f"{path}: annotation file name must be '<task id>_<YouTube id>.csv'")
         if task_id not in tasks:
             raise AnnotationError(f"{path}: annotation for unknown task {task_id} (not in {rel / 'tasks_primary.txt'})")
-        videos.append(VideoAnnotation(task_id, vid, parse_annotation(path, tasks[task_id])))
+        videos.append(VideoAnnotation(task_id, vid, *_sorted_with_order(_parse_rows(path, tasks[task_id]))))
     videos.sort(key=lambda v: (order[v.task], v.vid))
 
     actions_path = root / "actions_105.json"
