@@ -6,6 +6,7 @@ defaults:
 
 horizon: 3              # T: steps per window (the cache is keyed by it)
 progress: true          # tqdm bar while curating
+count_only: false       # print the window counts per split from the annotations alone (no features, no cache)
 
 hydra:
   run:

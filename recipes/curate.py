@@ -3,6 +3,7 @@
     python recipes/curate.py                              # PDPP split, T=3, 105 actions, stand-in features
     python recipes/curate.py horizon=6 data.split=plate   # any curation option (configs/data/default.yaml)
     python recipes/curate.py data=schema                  # a preset: SCHEMA's split, rounding and window
+    python recipes/curate.py data=pdpp count_only=true    # window counts from the annotations alone (no features)
     python recipes/curate.py data=real data.features_root=/data/crosstask   # the real features
 
 All splits (train, val, test) are curated at once into one cache entry keyed by every option, the
@@ -37,10 +38,20 @@ def main(cfg: DictConfig) -> None:
     from ddn_rl.data.curation import format_report
 
     t0 = time.perf_counter()
+    if cfg.get("count_only", False):
+        from ddn_rl.data.annotations import load_crosstask
+        from ddn_rl.data.curation import CurationConfig, count_windows
+
+        config = CurationConfig.from_mapping(cfg.data)
+        counts = count_windows(load_crosstask(config.annotations_root), config, int(cfg.horizon))
+        print("windows (annotations only, every video counted as having features): "
+              + ", ".join(f"{k}={v}" for k, v in counts.items()) + f" (T={cfg.horizon})")
+        return
     dataset = make_dataset(cfg)
     report = dataset.report
     print(format_report(report))
-    splits = ", ".join(f"{s}={report['splits'][s]['total']['windows']}" for s in report["splits"])
+    windows = {s: report["splits"][s]["total"]["windows"] for s in report["splits"]}
+    splits = ", ".join(f"{s}={n}" for s, n in windows.items()) + f", train+val={windows.get('train', 0) + windows.get('val', 0)}"
     print(f"\nwindows: {splits} (T={dataset.horizon}, obs_dim={dataset.obs_dim}, {dataset.num_actions} actions)")
     print(f"features: {report['features_description']}")
     print(f"cache: {dataset.cache_path}")

@@ -26,7 +26,8 @@ def _compose(overrides):
     [
         ("default", {"split": "pdpp", "observation": "pdpp", "time_rounding": "floor_ceil"}),
         ("plate", {"split": "plate", "observation": "pdpp"}),
-        ("schema", {"split": "plate", "observation": "schema", "time_rounding": "round"}),
+        ("schema", {"split": "plate", "observation": "schema", "time_rounding": "round_half_even", "vocabulary": 133}),
+        ("pdpp", {"split": "pdpp", "observation": "pdpp_release", "segment_order": "file", "short_video": "pad"}),
         ("random", {"split": "random"}),
     ],
 )

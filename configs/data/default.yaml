@@ -1,16 +1,18 @@
 # Curation options (ddn_rl.data.curation.CurationConfig; docs/data.md explains each and its default).
-# Every field is here; other data presets (data=plate, data=schema, data=random, data=real) start from
+# Every field is here; other data presets (data=pdpp, data=schema, data=plate, data=random, data=real) start from
 # this file and override a few. Recipes read it as `data:` with CurationConfig.from_mapping(cfg.data).
 annotations_root: null    # CrossTask release root (official layout); null = the copy vendored in ddn_rl/assets
 split: pdpp               # pdpp (1,943/805 video lists) | plate (2,200/340) | random (seeded 70/30 by video)
 split_seed: 0             # seed of the random split and of the validation carve-out
 val_fraction: 0.1         # share of each task's TRAIN videos held out as `val` (by video; test untouched)
 vocabulary: 105           # 105 merged actions | 133 task-specific steps
-time_rounding: floor_ceil # floor_ceil: start=floor, end=ceil (PDPP, PlaTe) | round (SCHEMA)
-observation: pdpp         # pdpp: 3 s from the step start / 3 s up to its end, mean -> 3200-d
+time_rounding: floor_ceil # floor_ceil: start=floor, end=ceil (PDPP, PlaTe) | round (halves up) | round_half_even (np.round, SCHEMA)
+segment_order: time       # a video's steps sorted by start time | file: the annotation file's row order (PDPP, SCHEMA)
+observation: pdpp         # pdpp: 3 s from the step start / the 3 s before its end [end-3, end-1], mean -> 3200-d
+                          # pdpp_release: PDPP's seconds (after = [end-2, end], shifted inside the video)
                           # schema: mean of the 3 s centred on the boundary | custom: frames/anchor/reduce
 frames: null              # custom only: seconds per observation
-anchor: null              # custom only: inside | center | outside
+anchor: null              # custom only: inside | pdpp | center | outside
 reduce: null              # custom only: mean | max (3200-d) | concat (3200 * frames)
 short_video: drop         # a video with fewer than T steps: drop | pad (repeat its first step, PDPP)
 features: standin         # standin (seeded renderer, docs/standin_features.md) | real | standin_v2 (object-state renderer)

@@ -59,7 +59,10 @@ class ObservationWindow:
     """Which seconds make an observation and how they are reduced to one vector.
 
     ``anchor``: ``'inside'`` — before-observation = the ``frames`` seconds from the step's start,
-    after-observation = the last ``frames`` seconds up to its end (PDPP); ``'center'`` — centred on
+    after-observation = the last ``frames`` seconds before its (rounded) end, ``[end - frames, end - 1]``;
+    ``'pdpp'`` — PDPP's release: the same before-observation, after-observation ``[end - frames + 1, end]``
+    (it ends *at* the rounded end second), and a window that would leave the video is shifted inside it
+    (PDPP's ``curate_dataset``) instead of clamped second by second; ``'center'`` — centred on
     the start / end boundary (SCHEMA's ±1 s for ``frames=3``); ``'outside'`` — the ``frames`` seconds
     just before the start / just after the end. ``reduce``: ``'mean'`` or ``'max'`` over the frames
     (width 3200) or ``'concat'`` (width ``3200 * frames``).
@@ -70,6 +73,8 @@ class ObservationWindow:
         ([10, 11, 12], [17, 18, 19])
         >>> ObservationWindow(3, "center", "concat").obs_dim
         9600
+        >>> ObservationWindow(3, "pdpp", "mean").after_seconds(20).tolist()
+        [18, 19, 20]
     """
 
     frames: int
@@ -81,12 +86,26 @@ class ObservationWindow:
         return FEATURE_DIM * (self.frames if self.reduce == "concat" else 1)
 
     def before_seconds(self, start: int | np.ndarray) -> np.ndarray:
-        base = {"inside": 0, "center": -(self.frames // 2), "outside": -self.frames}[self.anchor]
+        base = {"inside": 0, "pdpp": 0, "center": -(self.frames // 2), "outside": -self.frames}[self.anchor]
         return np.asarray(start)[..., None] + base + np.arange(self.frames)
 
     def after_seconds(self, end: int | np.ndarray) -> np.ndarray:
-        base = {"inside": -self.frames, "center": -(self.frames // 2), "outside": 0}[self.anchor]
+        base = {"inside": -self.frames, "pdpp": 1 - self.frames, "center": -(self.frames // 2), "outside": 0}[self.anchor]
         return np.asarray(end)[..., None] + base + np.arange(self.frames)
+
+    def fit(self, secs: np.ndarray, num_seconds: int) -> np.ndarray:
+        """The seconds ``[n, 2, frames]`` (before, after) that are read from a video of ``num_seconds``.
+
+        ``'pdpp'`` shifts a window that leaves the video inside it (before: the last ``frames`` seconds
+        when it would run past the end; after: the end is clipped to the last second and raised to at
+        least ``frames - 1``), as PDPP's loader does; every other anchor clamps each second to the video.
+        """
+        if self.anchor == "pdpp":
+            f = self.frames
+            first = np.clip(secs[:, 0, 0], 0, max(num_seconds - f, 0))
+            last = np.clip(secs[:, 1, -1], min(f - 1, num_seconds - 1), num_seconds - 1)
+            secs = np.stack([first[:, None] + np.arange(f), last[:, None] - f + 1 + np.arange(f)], axis=1)
+        return np.clip(secs, 0, num_seconds - 1)
 
     def reduce_frames(self, frames: np.ndarray) -> np.ndarray:
         """``[..., frames, 3200]`` -> ``[..., obs_dim]``."""
@@ -98,14 +117,15 @@ class ObservationWindow:
 
 
 #: Observation presets: name -> (frames, anchor, reduce).
-OBSERVATION_PRESETS = {"pdpp": (3, "inside", "mean"), "schema": (3, "center", "mean")}
+OBSERVATION_PRESETS = {"pdpp": (3, "inside", "mean"), "pdpp_release": (3, "pdpp", "mean"), "schema": (3, "center", "mean")}
 
 _CHOICES = {
     "split": ("pdpp", "plate", "random"),
     "vocabulary": (105, 133),
-    "time_rounding": ("floor_ceil", "round"),
-    "observation": ("pdpp", "schema", "custom"),
-    "anchor": ("inside", "center", "outside"),
+    "time_rounding": ("floor_ceil", "round", "round_half_even"),
+    "segment_order": ("time", "file"),
+    "observation": ("pdpp", "pdpp_release", "schema", "custom"),
+    "anchor": ("inside", "pdpp", "center", "outside"),
     "reduce": ("mean", "concat", "max"),
     "short_video": ("drop", "pad"),
     "features": ("standin", "real", "standin_v2"),
@@ -127,9 +147,13 @@ class CurationConfig:
         split_seed: seed of the ``random`` split and of the validation carve-out.
         val_fraction: share of each task's *train* videos moved to ``val`` (by video; test untouched).
         vocabulary: ``105`` merged actions (``actions_105.json``) or the ``133`` task steps.
-        time_rounding: ``'floor_ceil'`` (start = floor, end = ceil; PDPP, PlaTe) or ``'round'`` (SCHEMA).
+        time_rounding: ``'floor_ceil'`` (start = floor, end = ceil; PDPP, PlaTe), ``'round'`` (to the
+            nearest second, halves up) or ``'round_half_even'`` (``np.round``: halves to even; SCHEMA).
+        segment_order: a video's steps in ``'time'`` order (sorted by start) or in the annotation
+            file's row order (``'file'``; PDPP, SCHEMA: some files hold two annotation passes back to back).
         observation: window preset ``'pdpp'`` (3 s inside the step from its start / up to its end,
-            mean -> 3200-d), ``'schema'`` (3 s centred on the boundary, mean) or ``'custom'``.
+            mean -> 3200-d), ``'pdpp_release'`` (PDPP's exact seconds: after = ``[end-2, end]``, shifted
+            inside the video), ``'schema'`` (3 s centred on the boundary, mean) or ``'custom'``.
         frames, anchor, reduce: the window of ``'custom'`` (must be unset for a preset).
         short_video: a video with fewer than ``T`` steps is ``'drop'``-ped or ``'pad'``-ded by
             repeating its first step (PDPP).
@@ -149,6 +173,7 @@ class CurationConfig:
     val_fraction: float = 0.1
     vocabulary: int = 105
     time_rounding: str = "floor_ceil"
+    segment_order: str = "time"
     observation: str = "pdpp"
     frames: int | None = None
     anchor: str | None = None
@@ -262,6 +287,8 @@ class CurationConfig:
         opts = self.to_dict()
         opts.pop("annotations_root")  # the release enters the key through its content fingerprint
         opts.pop("features_root")  # the real source enters through its fingerprint
+        if self.segment_order == "time":
+            opts.pop("segment_order")  # the default keeps the cache keys written before the option existed
         if self.features == "real":
             opts.pop("standin_seed")  # both stand-in renderers keep it (and add version + parameter digest)
         return opts
@@ -420,11 +447,15 @@ def assign_splits(release: CrossTaskRelease, config: CurationConfig) -> tuple[di
 
 
 # ---- curation --------------------------------------------------------------------------------------------
-def _boundaries(video: VideoAnnotation, rounding: str) -> tuple[np.ndarray, np.ndarray]:
-    starts = np.array([s.start for s in video.segments])
-    ends = np.array([s.end for s in video.segments])
+def _boundaries(video: VideoAnnotation, rounding: str, order: str = "time") -> tuple[np.ndarray, np.ndarray]:
+    """The rounded start and end second of each segment, in ``order``."""
+    segments = video.segments_in(order)
+    starts = np.array([s.start for s in segments])
+    ends = np.array([s.end for s in segments])
     if rounding == "round":
         return np.floor(starts + 0.5).astype(np.int64), np.floor(ends + 0.5).astype(np.int64)
+    if rounding == "round_half_even":
+        return np.round(starts).astype(np.int64), np.round(ends).astype(np.int64)
     return np.floor(starts).astype(np.int64), np.ceil(ends).astype(np.int64)
 
 
@@ -456,18 +487,118 @@ class _ObserveJob:
     window: ObservationWindow
     rounding: str
     keep_frames: bool
+    order: str = "time"
 
     def __call__(self, video: VideoAnnotation):
         """-> (obs [n, 2, D], frames [n, 2, F, 3200] or None, clipped [n, 2, 2] bool, segments beyond end)."""
         n, window = len(video.segments), self.window
         n_sec = self.source.num_seconds(video)
-        b_start, b_end = _boundaries(video, self.rounding)
+        b_start, b_end = _boundaries(video, self.rounding, self.order)
         secs = np.stack([window.before_seconds(b_start), window.after_seconds(b_end)], axis=1)  # [n, 2, F]
         clipped = np.stack([(secs < 0).any(-1), (secs >= n_sec).any(-1)], axis=-1)
         beyond = int(sum(seg.end > n_sec for seg in video.segments))
-        uniq, inverse = np.unique(np.clip(secs, 0, n_sec - 1), return_inverse=True)
+        uniq, inverse = np.unique(window.fit(secs, n_sec), return_inverse=True)
         frames = self.source.read(video, uniq)[inverse.reshape(-1)].reshape(n, 2, window.frames, FEATURE_DIM)
         return window.reduce_frames(frames), (frames if self.keep_frames else None), clipped, beyond
+
+
+def _plan_videos(release: CrossTaskRelease, config: CurationConfig, horizon: int, source: FeatureSource | None):
+    """Which videos each split keeps and how many rows each stores: ``(splits, notes, plans, counts, longest)``.
+
+    ``source=None`` treats every video as having features (counting from the annotations alone).
+    """
+    episode_of = {id(v): i for i, v in enumerate(release.videos)}
+    splits, notes = assign_splits(release, config)
+    counts = {s: defaultdict(_new_counts) for s in SPLITS}
+    plans: dict[str, list[_Plan]] = {s: [] for s in SPLITS}
+    longest = 0
+    for split, videos in splits.items():
+        for v in videos:
+            c = counts[split][v.task]
+            c["videos"] += 1
+            n = len(v.segments)
+            longest = max(longest, n)
+            if source is not None and not source.available(v):
+                if config.missing_features == "error":
+                    path = getattr(source, "path", lambda _v: v.vid)(v)
+                    raise MissingFeaturesError(
+                        f"{path}: no feature file for video {v.vid} (task {v.task}); "
+                        "set data.missing_features=skip to drop such videos (they are counted in the report)"
+                    )
+                c["videos_dropped"]["no_feature_file"] += 1
+                if n >= horizon:
+                    c["windows_dropped"]["no_feature_file"] += n - horizon + 1
+                elif config.short_video == "pad":
+                    c["windows_dropped"]["no_feature_file"] += 1
+                continue
+            if n < horizon:
+                if config.short_video == "drop":
+                    c["videos_dropped"]["fewer_steps_than_horizon"] += 1
+                    continue
+                plans[split].append(_Plan(v, episode_of[id(v)], horizon, horizon - n))
+                c["videos_padded"] += 1
+            else:
+                plans[split].append(_Plan(v, episode_of[id(v)], n, 0))
+            c["videos_kept"] += 1
+    return splits, notes, plans, counts, longest
+
+
+def count_windows(
+    release: CrossTaskRelease, config: CurationConfig, horizon: int, source: FeatureSource | None = None
+) -> dict[str, int]:
+    """Windows per split (``train``, ``val``, ``test``, and ``train+val``) that :func:`curate` would store.
+
+    Reads the annotations only (``source=None``: every video counts as having features), so a
+    protocol's window counts can be checked in about a second without rendering or reading features.
+
+    Examples:
+        >>> from ddn_rl.data.annotations import load_crosstask
+        >>> pdpp = CurationConfig(segment_order="file", short_video="pad")
+        >>> counts = count_windows(load_crosstask(), pdpp, 3)
+        >>> counts["train+val"], counts["test"]
+        (11024, 4619)
+    """
+    horizon = validate_horizon(horizon)
+    _, _, plans, _, _ = _plan_videos(release, config, horizon, source)
+    out = {s: sum(p.rows - horizon + 1 for p in plans[s]) for s in SPLITS}
+    out["train+val"] = out["train"] + out["val"]
+    return out
+
+
+def describe_windows(
+    release: CrossTaskRelease, config: CurationConfig, horizon: int, split: str, source: FeatureSource | None = None
+) -> list[dict[str, Any]]:
+    """One record per window of ``split``, in window-id order: where in which video the window lies.
+
+    ``task``, ``video`` (YouTube id), ``episode`` (the video's index in the release, the batches'
+    ``episode``), ``segments`` (0-based positions of the window's steps in the video's step sequence,
+    in ``segment_order``; padded windows repeat position 0), ``steps`` (the 1-based task step numbers)
+    and ``seconds`` (``[start, end]`` of each step after ``time_rounding``). ``source`` must be the
+    feature source curation used when ``missing_features='skip'`` dropped videos.
+
+    Examples:
+        >>> from ddn_rl.data.annotations import load_crosstask
+        >>> rows = describe_windows(load_crosstask(), CurationConfig(max_videos=20), 3, "test")
+        >>> sorted(rows[0]), rows[0]["segments"]
+        (['episode', 'seconds', 'segments', 'steps', 'task', 'video'], [0, 1, 2])
+    """
+    horizon = validate_horizon(horizon)
+    if split not in SPLITS:
+        raise ConfigError(f"split: {split!r} is not one of {', '.join(map(repr, SPLITS))}")
+    _, _, plans, _, _ = _plan_videos(release, config, horizon, source)
+    out = []
+    for plan in plans[split]:
+        v = plan.video
+        segments = v.segments_in(config.segment_order)
+        starts, ends = _boundaries(v, config.time_rounding, config.segment_order)
+        rows = [0] * plan.pad + list(range(len(segments)))
+        for i in range(plan.rows - horizon + 1):
+            pos = rows[i : i + horizon]
+            out.append({
+                "task": v.task, "video": v.vid, "episode": plan.episode, "segments": pos,
+                "steps": [segments[k].step for k in pos], "seconds": [[int(starts[k]), int(ends[k])] for k in pos],
+            })
+    return out
 
 
 def curate(
@@ -492,41 +623,9 @@ def curate(
     window = config.window()
     vocab = Vocabulary.build(release, config.vocabulary)
     task_index = {t: i for i, t in enumerate(release.tasks)}
-    episode_of = {id(v): i for i, v in enumerate(release.videos)}
-    splits, notes = assign_splits(release, config)
 
     # ---- plan: which videos are kept, how many rows each --------------------------------------------
-    counts = {s: defaultdict(_new_counts) for s in SPLITS}
-    plans: dict[str, list[_Plan]] = {s: [] for s in SPLITS}
-    longest = 0
-    for split, videos in splits.items():
-        for v in videos:
-            c = counts[split][v.task]
-            c["videos"] += 1
-            n = len(v.segments)
-            longest = max(longest, n)
-            if not source.available(v):
-                if config.missing_features == "error":
-                    path = getattr(source, "path", lambda _v: v.vid)(v)
-                    raise MissingFeaturesError(
-                        f"{path}: no feature file for video {v.vid} (task {v.task}); "
-                        "set data.missing_features=skip to drop such videos (they are counted in the report)"
-                    )
-                c["videos_dropped"]["no_feature_file"] += 1
-                if n >= horizon:
-                    c["windows_dropped"]["no_feature_file"] += n - horizon + 1
-                elif config.short_video == "pad":
-                    c["windows_dropped"]["no_feature_file"] += 1
-                continue
-            if n < horizon:
-                if config.short_video == "drop":
-                    c["videos_dropped"]["fewer_steps_than_horizon"] += 1
-                    continue
-                plans[split].append(_Plan(v, episode_of[id(v)], horizon, horizon - n))
-                c["videos_padded"] += 1
-            else:
-                plans[split].append(_Plan(v, episode_of[id(v)], n, 0))
-            c["videos_kept"] += 1
+    splits, notes, plans, counts, longest = _plan_videos(release, config, horizon, source)
     total_windows = sum(p.rows - horizon + 1 for ps in plans.values() for p in ps)
     if total_windows == 0:
         raise ConfigError(
@@ -560,7 +659,7 @@ def curate(
     # ---- read/render and write, one video at a time ------------------------------------------------------
     total = sum(len(ps) for ps in plans.values())
     bar = tqdm(total=total, desc=f"curating T={horizon} ({source.name} features)", unit="video", disable=not progress)
-    job = _ObserveJob(source, window, config.time_rounding, config.keep_frames)
+    job = _ObserveJob(source, window, config.time_rounding, config.keep_frames, config.segment_order)
     ordered = [(split, plan) for split in SPLITS if split in storages for plan in plans[split]]
     with single_threaded_blas():
         results = map(job, (plan.video for _, plan in ordered))
@@ -571,7 +670,7 @@ def curate(
             offset = offsets[split]
             rows = np.concatenate([np.zeros(plan.pad, dtype=np.int64), np.arange(len(v.segments))])
             sl = slice(offset, offset + plan.rows)
-            actions = np.array([vocab.ids[(v.task, seg.step)] for seg in v.segments], dtype=np.int64)
+            actions = np.array([vocab.ids[(v.task, seg.step)] for seg in v.segments_in(config.segment_order)], dtype=np.int64)
             td["observation"][sl] = torch.from_numpy(np.ascontiguousarray(obs[rows, 0]))
             td["next", "observation"][sl] = torch.from_numpy(np.ascontiguousarray(obs[rows, 1]))
             if frames is not None:
@@ -605,6 +704,7 @@ def curate(
         "features_description": source.describe(),
         "horizon": horizon,
         "options": config.to_dict(),
+        "protocol": describe_protocol(config),
         "observation_window": dataclasses.asdict(window),
         "obs_dim": window.obs_dim,
         "num_actions": vocab.size,
@@ -621,6 +721,44 @@ def curate(
                 totals[k] += val
         report["splits"][split] = {"total": _plain(totals), "per_task": per_task}
     return report
+
+
+def describe_protocol(config: CurationConfig) -> dict[str, str]:
+    """The curation protocol in words: split, vocabulary, rounding, step order, observation window,
+    short-video rule and feature source (what every results file and table states).
+
+    Examples:
+        >>> describe_protocol(CurationConfig())["split"]
+        "pdpp (PDPP's video lists: 1,943 train (val carved out by video) / 805 test)"
+    """
+    split = {
+        "pdpp": "pdpp (PDPP's video lists: 1,943 train (val carved out by video) / 805 test)",
+        "plate": "plate (PlaTe/SCHEMA lists: 2,200 train (val carved out by video) / 340 test)",
+        "random": f"random (seeded 70/30 by video, stratified by task, seed {config.split_seed})",
+    }[config.split]
+    w = config.window()
+    placement = {
+        "inside": f"before = [start, start+{w.frames - 1}], after = [end-{w.frames}, end-1]",
+        "pdpp": f"before = [start, start+{w.frames - 1}], after = [end-{w.frames - 1}, end], shifted inside the video",
+        "center": f"{w.frames} s centred on the start / end second",
+        "outside": f"before = [start-{w.frames}, start-1], after = [end, end+{w.frames - 1}]",
+    }[w.anchor]
+    features = {"real": f"real CrossTask features ({config.features_root})", "standin": f"stand-in renderer (seed {config.standin_seed})",
+                "standin_v2": f"stand-in v2 renderer (seed {config.standin_seed})"}.get(config.features, config.features)
+    subset = ""
+    if config.video_fraction < 1.0 or config.max_videos is not None:
+        subset = f"; subset: video_fraction={config.video_fraction}, max_videos={config.max_videos}"
+    return {
+        "split": split + subset,
+        "vocabulary": f"{config.vocabulary} ({'merged actions' if config.vocabulary == 105 else 'task-specific steps'})",
+        "time_rounding": {"floor_ceil": "floor start / ceil end", "round": "round to nearest, halves up",
+                          "round_half_even": "np.round (halves to even)"}[config.time_rounding],
+        "segment_order": {"time": "sorted by start time", "file": "annotation file row order"}[config.segment_order],
+        "observation": f"{config.observation}: {placement}, {w.reduce} of {w.frames} s ({w.obs_dim}-d)",
+        "short_video": {"drop": "videos with fewer than T steps dropped",
+                        "pad": "videos with fewer than T steps padded with their first step"}[config.short_video],
+        "features": features,
+    }
 
 
 def format_report(report: dict[str, Any]) -> str:

@@ -132,6 +132,8 @@ def ensure_curated(
         "features": source.fingerprint(),
         "layout": CACHE_LAYOUT_VERSION,
     }
+    if config.segment_order == "file":  # the content then depends on the files' row order, which fingerprint() omits
+        key_inputs["release_order"] = release.order_fingerprint()
     path = resolve_cache_root(root) / "crosstask" / f"{source.name}-T{horizon}-{cache_key(key_inputs)}"
     if is_complete(path):
         logger.info("loading curated CrossTask windows from the cache %s", path)

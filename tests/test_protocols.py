@@ -1,0 +1,137 @@
+"""The peers' protocols as named presets (data=pdpp, data=schema): exact window counts on the vendored
+annotations, the file's row order, np.round, PDPP's observation seconds, and the protocol in words."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ddn_rl.data.annotations import load_crosstask
+from ddn_rl.data.curation import (
+    CurationConfig,
+    ObservationWindow,
+    _boundaries,
+    count_windows,
+    curate,
+    describe_protocol,
+    describe_windows,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _preset(name: str, *overrides: str) -> CurationConfig:
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(REPO / "configs"), version_base="1.3"):
+        return CurationConfig.from_mapping(compose(config_name="curate", overrides=[f"data={name}", *overrides]).data)
+
+
+@pytest.fixture(scope="module")
+def release():
+    return load_crosstask()
+
+
+@pytest.mark.parametrize(
+    "preset, horizon, train_val, test",
+    [
+        ("pdpp", 3, 11024, 4619),  # PDPP's rule on its lists (train + our val = PDPP's train)
+        ("pdpp", 4, 9336, 3929),
+        ("schema", 3, 12293, 2030),  # SCHEMA's rule on the PlaTe lists
+    ],
+)
+def test_preset_window_counts_on_the_vendored_annotations(release, preset, horizon, train_val, test):
+    counts = count_windows(release, _preset(preset), horizon)
+    assert (counts["train+val"], counts["test"]) == (train_val, test)
+    assert counts["val"] > 0 and counts["train"] + counts["val"] == counts["train+val"]
+
+
+def test_presets_set_the_peers_options():
+    pdpp, schema = _preset("pdpp"), _preset("schema")
+    assert (pdpp.split, pdpp.vocabulary, pdpp.time_rounding, pdpp.segment_order, pdpp.short_video, pdpp.observation) == (
+        "pdpp", 105, "floor_ceil", "file", "pad", "pdpp_release")
+    assert (schema.split, schema.vocabulary, schema.time_rounding, schema.segment_order, schema.short_video,
+            schema.observation) == ("plate", 133, "round_half_even", "file", "drop", "schema")
+    default = CurationConfig()
+    assert default.segment_order == "time" and "segment_order" not in default.cache_options()  # old cache keys hold
+    assert "segment_order" in pdpp.cache_options()
+
+
+def test_file_order_keeps_the_annotation_rows_as_written(release):
+    video = next(v for v in release.videos if v.file_order is not None)
+    path = release.root / "crosstask_release" / "annotations" / f"{video.task}_{video.vid}.csv"
+    rows = [line.split(",") for line in path.read_text().split()]
+    assert [s.step for s in video.segments_in("file")] == [int(r[0]) for r in rows]
+    assert [s.step for s in video.segments_in("time")] != [int(r[0]) for r in rows]
+    assert sum(v.file_order is not None for v in release.videos) == 52
+    # the windows follow the chosen order
+    config = CurationConfig(segment_order="file", max_videos=None)
+    windows = [w for w in describe_windows(release, config, 3, "train") + describe_windows(release, config, 3, "val")
+               + describe_windows(release, config, 3, "test") if w["video"] == video.vid]
+    assert [w["steps"][0] for w in windows] == [int(r[0]) for r in rows][: len(windows)]
+
+
+def test_rounding_variants():
+    from ddn_rl.data.annotations import Segment, VideoAnnotation
+
+    v = VideoAnnotation("1", "v", (Segment(1, 2.5, 3.5), Segment(2, 4.5, 6.2)))
+    assert _boundaries(v, "round_half_even")[0].tolist() == [2, 4]  # np.round: halves to even
+    assert _boundaries(v, "round_half_even")[1].tolist() == [4, 6]
+    assert _boundaries(v, "round")[0].tolist() == [3, 5]  # halves up
+    assert _boundaries(v, "floor_ceil")[1].tolist() == [4, 7]
+
+
+def test_pdpp_release_window_seconds():
+    w = ObservationWindow(3, "pdpp", "mean")
+    assert w.before_seconds(10).tolist() == [10, 11, 12] and w.after_seconds(20).tolist() == [18, 19, 20]
+    inside = ObservationWindow(3, "inside", "mean")
+    assert inside.after_seconds(20).tolist() == [17, 18, 19]  # the default stays inside the step
+    secs = np.stack([w.before_seconds(np.array([0, 28, 29])), w.after_seconds(np.array([1, 30, 31]))], axis=1)
+    fitted = w.fit(secs, 30)  # PDPP shifts windows inside the video rather than clamping each second
+    assert fitted[:, 0].tolist() == [[0, 1, 2], [27, 28, 29], [27, 28, 29]]
+    assert fitted[:, 1].tolist() == [[0, 1, 2], [27, 28, 29], [27, 28, 29]]
+    assert inside.fit(inside.before_seconds(np.array([28]))[:, None].repeat(2, 1), 30)[0, 0].tolist() == [28, 29, 29]
+
+
+def test_pdpp_release_observations_on_index_features(tmp_path):
+    from ddn_rl.data.features import NpyFeatureSource
+    from ddn_rl.data.toy import write_toy_features, write_toy_release
+
+    root = write_toy_release(tmp_path / "r", num_tasks=1, videos_per_task=3, seed=0)
+    rel = load_crosstask(root)
+    write_toy_features(tmp_path, rel, fill="index")
+    config = CurationConfig(annotations_root=str(root), split="random", features="real", features_root=str(tmp_path),
+                            observation="pdpp_release", val_fraction=0.0)
+    source = NpyFeatureSource(tmp_path)
+    curate(rel, config, 1, source, tmp_path / "out")
+    from tensordict import TensorDict
+
+    td = TensorDict.load_memmap(tmp_path / "out" / "train")
+    rows = describe_windows(rel, config, 1, "train", source)
+    n_sec = source.num_seconds(next(v for v in rel.videos if v.vid == rows[0]["video"]))
+    start, end = rows[0]["seconds"][0]
+    if 0 <= start <= n_sec - 3 and 2 <= end <= n_sec - 1:
+        assert float(td["observation"][0, 0]) == pytest.approx(start + 1)  # mean of start … start+2
+        assert float(td["next", "observation"][0, 0]) == pytest.approx(end - 1)  # mean of end-2 … end
+
+
+def test_describe_protocol_names_every_choice():
+    words = describe_protocol(_preset("pdpp"))
+    assert set(words) == {"split", "vocabulary", "time_rounding", "segment_order", "observation", "short_video", "features"}
+    assert "row order" in words["segment_order"] and "padded" in words["short_video"] and "[end-2, end]" in words["observation"]
+    assert "np.round" in describe_protocol(_preset("schema"))["time_rounding"]
+    assert "max_videos=40" in describe_protocol(CurationConfig(max_videos=40))["split"]
+
+
+@pytest.mark.parametrize("preset, horizon, expected", [("pdpp", 3, "test=4619, train+val=11024"),
+                                                       ("schema", 3, "test=2030, train+val=12293")])
+def test_curate_recipe_counts_without_rendering(tmp_path, preset, horizon, expected):
+    cmd = [sys.executable, str(REPO / "recipes" / "curate.py"), f"data={preset}", f"horizon={horizon}", "count_only=true",
+           f"hydra.run.dir={tmp_path}"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert expected in out.stdout
