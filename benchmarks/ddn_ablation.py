@@ -49,6 +49,7 @@ def main(argv=None):
     parser.add_argument("--loss", nargs="*", default=[])
     parser.add_argument("--model", nargs="*", default=[])
     parser.add_argument("--planners", nargs="*", default=["distance", "likelihood"])
+    parser.add_argument("--select", default=None, help="planner preset used for validation (model selection); default: the model config's")
     parser.add_argument("--features", default="standin")
     parser.add_argument("--horizon", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
@@ -75,6 +76,8 @@ def main(argv=None):
     model.pop("name")
     model.update(parse_kv(args.model))
     model["loss"] = {**model.get("loss", {}), **parse_kv(args.loss)}
+    if args.select is not None and args.system == "ddn":
+        model["planner"] = {**model.get("planner", {}), **PLANNERS[args.select]}
     system = build_system(args.system, data["train"].obs_dim, data["train"].num_actions, args.horizon, model)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as run_dir:
@@ -86,19 +89,20 @@ def main(argv=None):
     system.eval()
     last = result.history[-1]
     rows = []
-    planners = args.planners if args.system == "ddn" else ["prior_only"]
+    full = args.system in ("ddn", "ddn_paper")
+    planners = args.planners if full else ["prior_only"]
     for name in planners:
         options = PLANNERS[name]
-        if args.system == "ddn":
+        if full:
             system.set_planner(options)
         t1 = time.perf_counter()
         m = evaluate_planning(collect_plans(system, data[args.split]), n_resamples=200)["metrics"]
         row = {
             "name": args.name, "system": args.system, "features": args.features, "horizon": args.horizon,
-            "seed": args.seed, "epochs": args.epochs, "lr": args.lr, "split": args.split, "planner": name,
+            "seed": args.seed, "epochs": args.epochs, "lr": args.lr, "split": args.split, "planner": name, "select": args.select,
             "loss": model["loss"], "model": parse_kv(args.model), "best_epoch": result.best_epoch,
             "train_s": round(train_s, 1), "plan_s": round(time.perf_counter() - t1, 2),
-            "goal_variance": [round(v, 4) for v in system.ddn.goal_variance.tolist() if v == v] if hasattr(system, "ddn") else None,
+            "goal_variance": [round(v, 4) for v in system.ddn.goal_variance.tolist() if v > 0] if hasattr(system, "ddn") else None,
             "train_latent_error_relative": last.get("train/latent_error_relative"),
             "train_latent_std": last.get("train/latent_std"),
             **{k: round(100 * float(m[k]), 2) for k in ("success_rate", "mean_accuracy", "miou", "first_step_accuracy", "last_step_accuracy")},

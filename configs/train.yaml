@@ -2,7 +2,7 @@
 # (docs/training.md lists every key; the paper's schedule is `epochs=200`.)
 defaults:
   - data: default       # curation options (configs/data/default.yaml) + data.cache_root
-  - model: ddn          # ddn | ddn_no_t | ddn_no_p | any baseline of configs/model/
+  - model: ddn          # ddn | ddn_paper | ddn_no_t | ddn_no_p | any baseline of configs/model/
   - optim: default      # Adam 1e-4, ReduceLROnPlateau(0.5, 5), model selection, early stopping
   - logger: wandb       # wandb (offline by default) | csv | none
   - _self_
@@ -18,8 +18,12 @@ threads: null           # torch intra-op threads; null = torch's default (one pe
                         # other jobs share, threads=1 avoids OpenMP oversubscription (much faster then)
 
 hydra:
-  run:
-    dir: outputs/train/${model.name}-T${horizon}/${now:%Y-%m-%d_%H-%M-%S}
+  run:                  # microseconds: runs started together get their own directories; a run also
+                        # locks its directory (run.lock, docs/reliability.md) and refuses another run's
+    dir: outputs/train/${model.name}-T${horizon}/${now:%Y-%m-%d_%H-%M-%S-%f}
+  callbacks:
+    run_dir:            # claims the run directory before hydra writes .hydra/ into it
+      _target_: ddn_rl.training.rundir.RunDirCallback
   sweep:
     dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}

@@ -296,3 +296,13 @@ def test_latent_regulariser_penalises_a_collapsed_encoder():
 def test_new_options_are_checked(key, value):
     with pytest.raises(ValueError, match=f"model.loss.{key}"):
         DDNLoss(make_ddn(), **{key: value})
+
+
+def test_prior_head_decoder_is_p_predicting_a_latent_action_decoded_by_h():
+    ddn, batch = make_ddn(prior_head="decoder"), make_batch()
+    head = ddn.conjugate_dynamics.head
+    assert head[1] is ddn.action_decoder and head[0].out_features == ddn.latent_dim
+    out = DDNLoss(ddn)(batch)
+    assert grad_norm(out["loss_action_prior"], ddn.action_decoder.parameters()) > 0  # P's CE trains h too
+    with pytest.raises(ValueError, match="model.prior_head"):
+        make_ddn(prior_head="mlp")

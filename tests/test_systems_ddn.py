@@ -104,3 +104,23 @@ def test_set_planner_replans_the_same_weights():
     with pytest.raises(PlanningInputError, match="planner.beam_widht"):
         system.set_planner({"beam_widht": 2}, prefix="planner")
     assert system.config["planner"] == options  # unchanged by the refused options
+
+
+def test_model_configs_of_the_default_and_the_paper_preset():
+    """configs/model/ddn.yaml (this project's default) and ddn_paper.yaml (the paper) build and differ where documented."""
+    from ddn_rl.evaluation.pipeline import model_config
+
+    default, paper = model_config("ddn"), model_config("ddn_paper")
+    assert paper["planner"]["score"] == "distance" and paper["planner"]["prior_weight"] == 0.0
+    assert paper["loss"]["state_input"] == "predicted" and paper["loss"]["goal_contrast_weight"] == 0.0
+    assert paper["prior_head"] == "decoder"
+    assert default["planner"]["score"] == "likelihood" and default["loss"]["goal_contrast_weight"] > 0
+    for name, cfg in (("ddn", default), ("ddn_paper", paper)):
+        small = {**cfg, "latent_dim": 8, "hidden_dim": 8, "prior_hidden": 8, "planner": {**cfg["planner"], "beam_width": 3}}
+        system = build_system(name, OBS, A, T, config=small)
+        data = SyntheticWindows(num_windows=6, horizon=T, obs_dim=OBS, num_actions=A, batch_size=4)
+        system.calibrate(data)
+        assert system.ddn.goal_variance_for(0) is not None
+        batch = data.sample()
+        td = TensorDict({"observation": batch["observation"][:, 0], "goal_observation": batch["goal_observation"][:, 0]}, [4])
+        assert system.plan(td)["plan"].shape == (4, T)

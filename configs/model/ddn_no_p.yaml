@@ -17,7 +17,7 @@ loss:                    # DDNLoss options (docs/training.md: the defaults were 
   prior_weight: 1.0
   reconstruction_weight: 1.0
   action_input: hard       # what T receives: soft | hard (straight-through) | teacher (the true action)
-  state_input: observed    # P's and T's state after step 0: observed | predicted (Fig. 2c)
+  state_input: observed_after  # the state after step 0: observed_after (f of the observation after the previous step) | predicted | observed_start
   detach_target: false     # stop L_T's gradient through f(o_{t+1})
   diagnostics: true
 planner:                 # build_planner(ddn, horizon, **planner)

@@ -46,6 +46,9 @@ class DDNConfig:
     decoder_layers: int = 1  # linear layers of h
     use_forward_dynamics: bool = True
     use_conjugate_dynamics: bool = True
+    #: P's output layer: "linear" (hidden -> logits) or "decoder" (hidden -> a latent action ā, decoded
+    #: by h, the paper's form: P predicts ā_t and h maps it to an action)
+    prior_head: str = "linear"
 
     def __post_init__(self):
         for key in ("latent_dim", "hidden_dim", "encoder_layers", "forward_layers", "prior_hidden", "prior_layers", "decoder_layers"):
@@ -53,6 +56,8 @@ class DDNConfig:
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"model.{key}: must be a positive integer, got {value!r}")
         activation_class(self.activation)  # raises on unknown names
+        if self.prior_head not in ("linear", "decoder"):
+            raise ValueError(f"model.prior_head: {self.prior_head!r} is not one of ['linear', 'decoder']")
         if not (self.use_forward_dynamics or self.use_conjugate_dynamics):
             raise ValueError("model: at least one of use_forward_dynamics / use_conjugate_dynamics must be true")
 
@@ -110,26 +115,28 @@ class DualDynamicsNetwork(nn.Module):
             if cfg.use_conjugate_dynamics
             else None
         )
+        if self.conjugate_dynamics is not None and cfg.prior_head == "decoder":  # P's ā_t, decoded by h (shared)
+            self.conjugate_dynamics.head = nn.Sequential(nn.Linear(cfg.prior_hidden, cfg.latent_dim), self.action_decoder)
         # T's per-dimension squared error to the goal with r steps still to go (index r), measured by
-        # ddn_rl.planners.calibration on validation windows; NaN = not calibrated. Saved with the weights.
-        self.register_buffer("goal_variance", torch.full((MAX_CALIBRATED_STEPS,), float("nan")))
+        # ddn_rl.planners.calibration on validation windows; 0 = not calibrated. Saved with the weights.
+        self.register_buffer("goal_variance", torch.zeros(MAX_CALIBRATED_STEPS))
 
     def goal_variance_for(self, remaining: int) -> float | None:
         """T's calibrated per-dimension goal variance with ``remaining`` steps to go (None: not calibrated)."""
         values = self.goal_variance
         index = min(int(remaining), values.numel() - 1)
         value = float(values[index])
-        if value != value:  # NaN: this count was not measured; fall back to the nearest measured below it
-            measured = [i for i in range(index) if float(values[i]) == float(values[i])]
+        if not value > 0:  # this count was not measured: the nearest measured one below it
+            measured = [i for i in range(index) if float(values[i]) > 0]
             if not measured:
                 return None
             value = float(values[measured[-1]])
-        return max(value, 1e-8)
+        return value
 
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
         key = prefix + "goal_variance"
         if key not in state_dict:  # checkpoints written before the calibration existed: uncalibrated
-            state_dict = {**state_dict, key: torch.full_like(self.goal_variance, float("nan"))}
+            state_dict = {**state_dict, key: torch.zeros_like(self.goal_variance)}
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs)
 
     @property

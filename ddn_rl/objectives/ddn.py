@@ -28,14 +28,31 @@ The ablations are configurations of the same loss: without T ("w/o T") P's state
 state at every step and the loss is ``L_P``; without P ("w/o P") T is rolled out on the true actions
 and the loss is ``α·L_T + φ``.
 
-Options where the paper is ambiguous (defaults, in bold, measured on the validation split: docs/training.md):
+Training T for planning (each an option, off by default unless the model config turns it on; what
+each is worth is measured in docs/results.md):
+
+- ``loss_rollout`` (``rollout_weight``): T's NLL along its own open-loop rollout from ``x_0`` on the
+  true actions, over the whole horizon (multi-step consistency: the planner scores exactly such rollouts).
+- ``loss_goal_contrast`` (``goal_contrast_weight``, ``goal_contrast_negatives`` = K): the true plan must
+  reach the goal better than K near misses (the true plan with one step replaced): cross-entropy over
+  ``log N(x_g; x̂_T, I)`` of the ``1 + K`` rollouts. It is the goal term of the likelihood plan score,
+  trained to rank plans, and it cannot be met by a collapsed latent space (every plan would tie).
+  Diagnostic ``goal_contrast_accuracy``: how often the true plan ranks first.
+- ``loss_latent_reg`` (``latent_reg_weight``): :func:`variance_covariance_penalty` on the encoded
+  states, an anti-collapse term that lets T's loss carry weight (``alpha``) without shrinking f.
+
+Options where the paper is ambiguous (the defaults of ``configs/model/ddn.yaml`` were measured on the
+validation split: docs/results.md):
 
 - ``action_input``: what T receives as the action: ``"soft"`` (the expected embedding under P's
-  softmax, differentiable), **``"hard"``** (the embedding of P's argmax with a straight-through gradient),
+  softmax, differentiable), ``"hard"`` (the embedding of P's argmax with a straight-through gradient),
   ``"teacher"`` (the embedding of the true action: teacher forcing of T's action).
-- ``state_input``: the current state of steps ``t > 0``: ``"predicted"`` (T's prediction, Fig. 2c)
-  or **``"observed"``** (``f(o_t)`` of the observed intermediate observation: teacher forcing).
-- ``detach_target``: stop the gradient of ``L_T`` through the target ``f(o_{t+1})`` (**False**).
+- ``state_input``: the current state of steps ``t > 0`` for P and T: ``"observed_after"``
+  (``f`` of the observation *after* step ``t − 1``, i.e. ``("next", "observation")`` of step ``t − 1``:
+  the state T is trained to predict and the planner feeds back, teacher-forced), ``"predicted"``
+  (T's own prediction, Fig. 2c) or ``"observed_start"`` (``f`` of the observation at the *start* of
+  step ``t``, which already shows ``a_t``: what wave 1 called ``"observed"``, still accepted as a name).
+- ``detach_target``: stop the gradient of ``L_T`` through the target ``f(o_{t+1})``.
 
 Examples:
     >>> import torch
@@ -114,8 +131,8 @@ def variance_covariance_penalty(states: torch.Tensor, target_std: float = 1.0) -
     least ``target_std`` across the batch and the dimensions are decorrelated; large for a collapsed f.
 
     Examples:
-        >>> float(variance_covariance_penalty(torch.zeros(8, 4)))  # collapsed: every std is 0 -> 1 (x 1)
-        1.0
+        >>> round(float(variance_covariance_penalty(torch.zeros(8, 4))), 2)  # collapsed: 1 - sqrt(1e-4)
+        0.99
         >>> bool(variance_covariance_penalty(3 * torch.randn(4096, 4)) < 0.05)
         True
     """

@@ -40,7 +40,7 @@ def calibrate_goal_variance(ddn, windows: Iterable, store: bool = True) -> torch
         ddn: a :class:`~ddn_rl.modules.DualDynamicsNetwork` with forward dynamics.
         windows: batches with ``observation`` ``[B, T, D]`` (step 0 is the start), ``goal_observation``
             (``[B, T, D]`` or ``[B, D]``) and ``action`` ``[B, T]``; e.g. ``dataset.iter_windows(1024)``.
-        store: write the result into ``ddn.goal_variance`` (the rest of the buffer: NaN).
+        store: write the result into ``ddn.goal_variance`` (the rest of the buffer: 0, not measured).
 
     Returns:
         ``σ²_r`` for ``r = 0 … T − 1``, float32 on the CPU.
@@ -76,7 +76,7 @@ def calibrate_goal_variance(ddn, windows: Iterable, store: bool = True) -> torch
     variance = (sums / (counts * ddn.latent_dim)).float().clamp_min(1e-8)
     if store:
         buffer = ddn.goal_variance
-        buffer.fill_(float("nan"))
+        buffer.zero_()
         n = min(buffer.numel(), variance.numel())
         buffer[:n] = variance[:n].to(buffer.device)
     return variance.cpu()

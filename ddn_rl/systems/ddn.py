@@ -1,10 +1,12 @@
-"""DDN and its two ablations as planning systems: ``model=ddn``, ``model=ddn_no_t``, ``model=ddn_no_p``.
+"""DDN, the paper's form and the two ablations as planning systems: ``model=ddn``, ``model=ddn_paper``,
+``model=ddn_no_t``, ``model=ddn_no_p``.
 
 One class, :class:`DDNSystem`, holds a :class:`~ddn_rl.modules.DualDynamicsNetwork`, its
 :class:`~ddn_rl.objectives.DDNLoss` and a planner from :func:`ddn_rl.planners.build_planner`. The
 ablations are the same class registered with one architectural switch fixed:
 
-- ``ddn``: the full model (T and P);
+- ``ddn``: the full model (T and P) with this project's measured defaults (docs/results.md);
+- ``ddn_paper``: the full model as the paper states it (Fig. 2c training, distance-only beam ranking);
 - ``ddn_no_t``: ``use_forward_dynamics=False``, P alone (a goal-conditioned RNN policy on expert actions);
 - ``ddn_no_p``: ``use_conjugate_dynamics=False``, T alone (its latent space collapses, as the paper reports).
 
@@ -190,6 +192,13 @@ class DDNSystem(PlanningSystem):
                 return self.__dict__["_walkthrough"].order(clips)
         finally:
             self.train(was_training)
+
+
+@register_system("ddn_paper")
+class DDNPaper(DDNSystem):
+    """DDN as the paper states it: Fig. 2c training (P's predicted states and actions through T) and
+    beams ranked by the distance to the goal alone (``configs/model/ddn_paper.yaml``); its own row
+    beside the default ``ddn`` in every table."""
 
 
 @register_system("ddn_no_t")
