@@ -12,10 +12,13 @@ walkthrough-only ones), and scored on the test split:
   back in order with ``system.order`` (:func:`ddn_rl.evaluation.evaluate.evaluate_walkthrough`),
   Hamming distance and pairwise accuracy.
 
-Each cell is the mean over seeds with a 90 % Student-t interval over seeds
-(:func:`ddn_rl.metrics.aggregate_over_seeds`). The run directory gets ``tables.md`` (both tables),
-``results.json`` (every number: per seed, with bootstrap intervals over windows, and aggregated) and a
-W&B run (offline by default) with the tables and the aggregated numbers.
+Each cell is the mean over seeds with a 90 % interval that covers both the training-seed spread and the
+test-sampling error (:func:`ddn_rl.metrics.bootstrap.seed_video_interval`: a t-interval with the seeds'
+variance plus the bootstrap variance over test videos; a deterministic system such as retrieval gets the
+width of its test-sampling error, not zero). The run directory gets ``tables.md`` (both tables, headed by
+the protocol, the interval method and the metric variants), ``results.json`` (every number: per seed,
+with bootstrap intervals over test videos, and aggregated; the same self-description) and a W&B run
+(offline by default) with the tables and the aggregated numbers.
 
 Usage::
 
@@ -168,7 +171,8 @@ def run_one(
         "val_metrics": result.val_metrics,
     }
     t1 = time.perf_counter()
-    eval_kwargs = dict(confidence=float(cfg.confidence), n_resamples=int(cfg.n_resamples), seed=int(cfg.eval_seed))
+    eval_kwargs = dict(confidence=float(cfg.confidence), n_resamples=int(cfg.n_resamples), seed=int(cfg.eval_seed),
+                       keep_per_window=True)  # per-window values for the interval over seeds and videos (popped later)
     if plans:
         outcome = collect_plans(system, test, batch_size=int(cfg.eval_batch_size), device=device)  # with the start's frames when kept
         record["planning"] = evaluate_planning(outcome, **eval_kwargs)
@@ -180,14 +184,40 @@ def run_one(
     return record
 
 
-def aggregate(records: list[dict], table: str, metrics: tuple[str, ...], confidence: float) -> dict:
-    """``{T: {system: {metric: (mean, low, high)}}}`` over seeds, for one table."""
+def split_per_window(record: dict, store: dict) -> None:
+    """Move the per-window values of ``record`` into ``store[(table, T, system)]`` (a list over seeds)
+    and the windows' video ids into ``store[(table, T)]``; results files keep only the aggregates."""
+    for table in ("planning", "walkthrough"):
+        if table in record and "per_window" in record[table]:
+            store.setdefault((table, record["horizon"], record["system"]), []).append(record[table].pop("per_window"))
+            store[(table, record["horizon"])] = record[table].pop("video")
+
+
+def aggregate(records: list[dict], table: str, metrics: tuple[str, ...], confidence: float,
+              per_window: Mapping | None = None, n_resamples: int = 1000, seed: int = 0) -> dict:
+    """``{T: {system: {metric: (mean, low, high)}}}`` over seeds, for one table.
+
+    With the per-window values of every seed (``per_window``, from :func:`split_per_window`) the interval
+    is :func:`~ddn_rl.metrics.bootstrap.seed_video_interval` (seeds + test videos); without them the
+    Student-t interval over seeds alone (:func:`~ddn_rl.metrics.aggregate_over_seeds`).
+    """
+    import numpy as np
+
     from ddn_rl.metrics import aggregate_over_seeds
+    from ddn_rl.metrics.bootstrap import seed_video_interval
 
     grouped: dict[int, dict[str, list[dict]]] = {}
     for r in records:
         if table in r:
             grouped.setdefault(r["horizon"], {}).setdefault(r["system"], []).append({m: r[table]["metrics"][m] for m in metrics})
+
+    def over_seeds(h: int, name: str, per_seed: list[dict]) -> dict:
+        values = (per_window or {}).get((table, h, name))
+        if not values or len(values) != len(per_seed):
+            return aggregate_over_seeds(per_seed, confidence=confidence)
+        groups = per_window.get((table, h))
+        return {m: seed_video_interval(np.stack([v[m] for v in values]), groups, confidence=confidence,
+                                       n_resamples=n_resamples, seed=seed) for m in metrics}
 
     def clipped(cells: dict) -> dict:  # a t-interval can leave the metric's range: clip it for display
         out = {}
@@ -197,7 +227,7 @@ def aggregate(records: list[dict], table: str, metrics: tuple[str, ...], confide
         return out
 
     return {
-        h: {name: clipped(aggregate_over_seeds(per_seed, confidence=confidence)) for name, per_seed in systems.items()}
+        h: {name: clipped(over_seeds(h, name, per_seed)) for name, per_seed in systems.items()}
         for h, systems in grouped.items()
     }
 
@@ -244,11 +274,33 @@ def describe_data(data: Mapping) -> dict:
     }
 
 
+def describe_comparison(cfg: DictConfig, records: list[dict], confidence: float) -> dict:
+    """The protocol, the tables' interval method and the metric variants (tables.md and results.json)."""
+    from ddn_rl.data.curation import CurationConfig, describe_protocol
+    from ddn_rl.evaluation.report import describe_evaluation
+    from ddn_rl.metrics.bootstrap import INTERVAL_METHODS
+
+    per_run = next((r["planning"] for r in records if "planning" in r), None) or next(
+        (r["walkthrough"] for r in records if "walkthrough" in r), {})
+    by_video = (per_run.get("interval") or {}).get("method", "videos") == "videos"
+    interval = {
+        "method": "seeds+videos" if by_video else "seeds+windows",
+        "description": INTERVAL_METHODS["seeds+videos"] if by_video else
+        INTERVAL_METHODS["seeds+videos"].replace("over videos", "over windows (no video ids)"),
+        "confidence": confidence,
+        "n_resamples": int(cfg.n_resamples),
+        "num_videos": (per_run.get("interval") or {}).get("num_videos"),
+        "num_windows": (per_run.get("interval") or {}).get("num_windows"),
+        "per_run": per_run.get("interval"),
+    }
+    return describe_evaluation(describe_protocol(CurationConfig.from_mapping(cfg.data)), interval, per_run.get("metric_variants"))
+
+
 def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
     """Everything :func:`main` does, callable from tests and notebooks; returns the results dict."""
     import torch
 
-    from ddn_rl.evaluation.report import plain, write_results
+    from ddn_rl.evaluation.report import evaluation_note, plain, write_results
     from ddn_rl.training.logging import close_logger, log_scalars, log_text, make_logger
     from ddn_rl.utils.io import atomic_write_text
     from ddn_rl.utils.recipe import make_device
@@ -269,6 +321,7 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
     snapshot = model_configs(cfg, systems)  # fails early on a missing config
     logger = make_logger(cfg.logger, run_dir, "compare", config={**as_dict(cfg), "model_configs": snapshot})
     records: list[dict] = []
+    per_window: dict = {}
     data_info: dict[int, dict] = {}
     t_start = time.perf_counter()
     try:
@@ -288,6 +341,7 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
                 for name in systems:
                     tables = {t for t, names in (("planning", planning), ("walkthrough", walkthrough)) if name in names}
                     rec = run_one(cfg, name, horizon, seed, variants.get(name, data), run_dir, tables, snapshot)
+                    split_per_window(rec, per_window)
                     records.append(rec)
                     summary = {f"T{horizon}/{t}/{name}/{k}": v for t in ("planning", "walkthrough") if t in rec for k, v in rec[t]["metrics"].items()}
                     log_scalars(logger, summary, step=len(records))
@@ -297,17 +351,21 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
                         flush=True,
                     )
         confidence = float(cfg.confidence)
-        table1 = aggregate(records, "planning", PLANNING_METRICS, confidence)
-        table2 = aggregate(records, "walkthrough", WALKTHROUGH_METRICS, confidence)
+        agg_kwargs = dict(per_window=per_window, n_resamples=int(cfg.n_resamples), seed=int(cfg.eval_seed))
+        table1 = aggregate(records, "planning", PLANNING_METRICS, confidence, **agg_kwargs)
+        table2 = aggregate(records, "walkthrough", WALKTHROUGH_METRICS, confidence, **agg_kwargs)
         md1 = render_table(table1, planning, PLANNING_METRICS) if table1 else ""
         md2 = render_table(table2, walkthrough, WALKTHROUGH_METRICS, fmt={"hamming_distance": plain}) if table2 else ""
         elapsed = time.perf_counter() - t_start
         sources = sorted({d["feature_source"] for d in data_info.values()})
+        description = describe_comparison(cfg, records, confidence)
         header = (
             f"Command: `{shlex.join(['python', *sys.argv])}`. "
             f"Features: {', '.join(sources)} ({'stand-in renderer, NOT the real CrossTask features' if any(s.startswith('standin') for s in sources) else 'real'}). "
-            f"Seeds {seeds}; cells: mean over seeds [{int(round(100 * confidence))}% t-interval over seeds, clipped to the metric's range]; "
-            f"SR, mAcc, mIoU, pairwise accuracy in %, Hamming distance in clips. Total time {elapsed / 60:.1f} min."
+            f"Seeds {seeds}; cells: mean over seeds [{int(round(100 * confidence))}% interval over training seeds and test videos: "
+            f"{description['interval']['description']}; clipped to the metric's range]; "
+            f"SR, mAcc, mIoU, pairwise accuracy in %, Hamming distance in clips. Total time {elapsed / 60:.1f} min.\n\n"
+            + evaluation_note(description)
         )
         text = "\n\n".join(
             part
@@ -323,6 +381,7 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
         ) + "\n"
         atomic_write_text(run_dir / "tables.md", text)
         results = {
+            "evaluation": description,
             "tables": {"planning": table1, "walkthrough": table2},
             "markdown": {"planning": md1, "walkthrough": md2},
             "runs": records,

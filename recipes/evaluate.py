@@ -6,9 +6,12 @@
 
 Loads the checkpoint (``torch.load(weights_only=True)``), rebuilds the dataset with the options its
 training run used, plans each window once (start and goal observations in, T actions out), prints a
-table of SR / mAcc / mIoU with 90 % bootstrap intervals and every named metric variant, writes
-``predictions.jsonl`` and ``results.json`` (last, atomically) in the run directory, and logs the
-metrics, a table of example plans in words and the per-step accuracy plot to W&B (offline by default).
+table of SR / mAcc / mIoU with 90 % bootstrap intervals over test videos and every named metric variant,
+headed by the protocol (split, vocabulary, rounding, step order, observation window, short videos,
+features), the interval method and how the variants were computed; writes ``predictions.jsonl`` (with
+each window's task, video, steps and seconds) and ``results.json`` (last, atomically) in the run
+directory, and logs the metrics, a table of example plans in words and the per-step accuracy plot to
+W&B (offline by default).
 """
 
 from __future__ import annotations
@@ -75,7 +78,27 @@ def make_test_data(cfg: DictConfig, checkpoint: Path, payload):
         raise ValueError(f"horizon: the checkpoint plans {payload['system']['horizon']} steps but the data are for {horizon}")
     curation = CurationConfig.from_mapping({**OmegaConf.to_container(data_cfg, resolve=True), "cache_root": cache_root})
     root = hydra.utils.to_absolute_path(cache_root) if cache_root else None
-    return CrossTaskPlanning(cfg.split, horizon=horizon, config=curation, root=root, batch_size=int(cfg.batch_size))
+    data = CrossTaskPlanning(cfg.split, horizon=horizon, config=curation, root=root, batch_size=int(cfg.batch_size))
+    data.curation_config = curation  # what results.json records as the data actually used
+    data.options_from = "training run config" if run_cfg is not None else "command line (data.*)"
+    return data
+
+
+def window_info(data, outcome):
+    """Per window: task, video id, step positions and seconds (None when they cannot be matched)."""
+    from ddn_rl.data.annotations import load_crosstask
+    from ddn_rl.data.curation import describe_windows
+    from ddn_rl.data.features import make_feature_source
+
+    config = data.curation_config
+    release = load_crosstask(config.annotations_root)
+    source = make_feature_source(config, release) if config.missing_features == "skip" else None
+    rows = describe_windows(release, config, data.horizon, data.split, source)
+    if len(rows) != data.num_windows or (outcome.video is not None and
+                                         any(rows[int(w)]["episode"] != int(v) for w, v in zip(outcome.window, outcome.video))):
+        log.warning("the windows of %s do not match the annotations' description; predictions.jsonl omits task/video/seconds", data)
+        return None
+    return [rows[int(w)] for w in outcome.window]
 
 
 def example_rows(outcome, names, k: int):
@@ -145,28 +168,39 @@ def run(cfg: DictConfig) -> Path:
     t0 = time.perf_counter()
     outcome = collect_plans(system, data, batch_size=int(cfg.batch_size), device=device)
     plan_s = time.perf_counter() - t0
-    planning = evaluate_planning(outcome, confidence=float(cfg.confidence), n_resamples=int(cfg.bootstrap_resamples), seed=int(cfg.seed))
+    interval = cfg.get("interval", "videos")
+    miou_batch = cfg.get("miou_batch_size", 32)
+    planning = evaluate_planning(outcome, confidence=float(cfg.confidence), n_resamples=int(cfg.bootstrap_resamples), seed=int(cfg.seed),
+                                 interval=interval, miou_batch_size=None if miou_batch is None else int(miou_batch))
     walk = None
     if cfg.walkthrough and getattr(system, "supports_walkthrough", False):
         walk = evaluate_walkthrough(system, data, batch_size=int(cfg.batch_size), seed=int(cfg.seed), confidence=float(cfg.confidence),
-                                    n_resamples=int(cfg.bootstrap_resamples), device=device)
+                                    n_resamples=int(cfg.bootstrap_resamples), device=device, interval=interval)
+    from ddn_rl.data.curation import describe_protocol
+    from ddn_rl.evaluation.report import describe_evaluation, evaluation_note
+
+    description = describe_evaluation(describe_protocol(data.curation_config), planning["interval"], planning["metric_variants"])
 
     name = f"{system.system_name} (T={data.horizon})"
     m, iv = planning["metrics"], planning["intervals"]
     headline = {name: {k: (m[k], *iv[k]) for k in HEADLINE}}
     variants = {name: {k: m[k] for k in m if k not in HEADLINE}}
     level = int(round(100 * float(cfg.confidence)))
-    print(f"\n{cfg.split} split: {outcome.gt.shape[0]} windows, planned in {plan_s:.2f} s on {device}")
+    units = "videos" if planning["interval"]["method"] == "videos" else "windows"
+    print(f"\n{cfg.split} split: {outcome.gt.shape[0]} windows of {planning['interval']['num_videos'] or '?'} videos, "
+          f"planned in {plan_s:.2f} s on {device}")
+    print(evaluation_note(description))
     if data.feature_source.startswith("standin"):
         print(f"features: STAND-IN ({data.feature_source}: seeded renderer over the real CrossTask annotations). These numbers measure the\n"
               "pipeline on synthetic features; they are not comparable with the paper's numbers on real features.")
     else:
         print("features: real CrossTask features")
-    print(f"\nProcedure planning, % with {level} % bootstrap intervals:\n" + metrics_table(headline))
-    print("\nNamed variants (docs/metrics.md):\n" + metrics_table(variants))
+    print(f"\nProcedure planning, % with {level} % bootstrap intervals over test {units}:\n" + metrics_table(headline))
+    batch_label = "mIoU (whole split as one batch)" if miou_batch is None else f"mIoU (batch of {int(miou_batch)})"
+    print("\nNamed variants (docs/metrics.md), no intervals:\n" + metrics_table(variants, labels={"miou/batch": batch_label}))
     if walk is not None:
         wm, wi = walk["metrics"], walk["intervals"]
-        print("\nWalkthrough planning:\n" + metrics_table(
+        print(f"\nWalkthrough planning, {level} % bootstrap intervals over test {units}:\n" + metrics_table(
             {name: {"hamming_distance": (wm["hamming_distance"], *wi["hamming_distance"]),
                     "pairwise_accuracy": (wm["pairwise_accuracy"], *wi["pairwise_accuracy"])}},
             fmt={"hamming_distance": plain}))
@@ -175,7 +209,8 @@ def run(cfg: DictConfig) -> Path:
     for window, gt, pred, ok in examples[:5]:
         print(f"  window {window}: {'✓' if ok else '✗'}  truth: {gt}\n{'':>{len(str(window)) + 13}}plan:  {pred}")
 
-    predictions = write_predictions(run_dir / "predictions.jsonl", outcome.window, outcome.gt, outcome.pred, names)
+    predictions = write_predictions(run_dir / "predictions.jsonl", outcome.window, outcome.gt, outcome.pred, names,
+                                    window_info=window_info(data, outcome))
     plot = plot_accuracy_by_step(planning["accuracy_by_step"], run_dir / "accuracy_by_step.png")
     logger = make_logger(cfg.logger, run_dir, f"eval_{system.system_name}_T{data.horizon}", config=OmegaConf.to_container(cfg, resolve=True))
     try:
@@ -190,19 +225,24 @@ def run(cfg: DictConfig) -> Path:
         log_artifact(logger, predictions, name=f"predictions_{system.system_name}_T{data.horizon}", kind="predictions")
     finally:
         close_logger(logger)
+    config = OmegaConf.to_container(cfg, resolve=True)
+    config["data"] = {**data.curation_config.to_dict(), "cache_root": cfg.data.get("cache_root")}  # the data actually used
     results = {
         "checkpoint": str(checkpoint),
         "system": system.system_name,
         "split": cfg.split,
         "horizon": data.horizon,
         "feature_source": data.feature_source,
+        "evaluation": description,
+        "data": {"options": data.curation_config.to_dict(), "options_from": data.options_from,
+                 "cache_path": str(data.cache_path), "windows": int(data.num_windows)},
         "data_report": data.report,
         "planner": (getattr(system, "config", None) or {}).get("planner"),
         "planning": planning,
         "walkthrough": walk,
         "plan_seconds": plan_s,
         "predictions": str(predictions),
-        "config": OmegaConf.to_container(cfg, resolve=True),
+        "config": config,
     }
     path = write_results(run_dir / "results.json", results)
     print(f"\npredictions: {predictions}\nresults: {path}")

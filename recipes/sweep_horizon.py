@@ -5,7 +5,9 @@ test split, and plot SR, mAcc and mIoU against T (the paper's bar plot).
     python recipes/sweep_horizon.py horizons=[3,4] epochs=5 logger=none
 
 Writes ``horizon_sweep.png``, ``horizon_sweep.md`` and ``results.json`` (last, atomically) in the
-run directory, and logs the metrics and the plot to W&B (offline by default).
+run directory, and logs the metrics and the plot to W&B (offline by default). The tables and
+results.json state the protocol, the interval method (90 % bootstrap over test videos) and the metric
+variants.
 """
 
 from __future__ import annotations
@@ -30,7 +32,8 @@ METRICS = ("success_rate", "mean_accuracy", "miou")
 def run(cfg: DictConfig) -> Path:
     from ddn_rl.evaluation.pipeline import make_splits, model_config, train_and_evaluate
     from ddn_rl.evaluation.plots import plot_metric_vs_horizon
-    from ddn_rl.evaluation.report import metrics_table, write_results
+    from ddn_rl.data.curation import CurationConfig, describe_protocol
+    from ddn_rl.evaluation.report import describe_evaluation, evaluation_note, metrics_table, write_results
     from ddn_rl.training.logging import close_logger, log_scalars, make_logger
     from ddn_rl.utils.io import atomic_write_text
     from ddn_rl.utils.recipe import make_device
@@ -70,7 +73,12 @@ def run(cfg: DictConfig) -> Path:
         title = f"{'stand-in (' + feature_source + ')' if feature_source.startswith('standin') else 'real'} CrossTask features"
         plot = plot_metric_vs_horizon(curves, run_dir / "horizon_sweep.png", metrics=METRICS, title=title)
         tables = [f"## T = {h}\n\n" + metrics_table({s: curves[s][h] for s in systems}, metrics=METRICS) for h in horizons]
-        md = atomic_write_text(run_dir / "horizon_sweep.md", f"# Horizon sweep ({title})\n\n" + "\n\n".join(tables) + "\n")
+        first = records[0]["planning"]
+        description = describe_evaluation(describe_protocol(CurationConfig.from_mapping(cfg.data)), first["interval"],
+                                          first["metric_variants"])
+        md = atomic_write_text(run_dir / "horizon_sweep.md", f"# Horizon sweep ({title})\n\n" + evaluation_note(description)
+                               + f"\n\nCells: % [{int(round(100 * float(cfg.confidence)))} % interval over that T's test videos].\n\n"
+                               + "\n\n".join(tables) + "\n")
         if logger is not None and type(logger).__name__ == "WandbLogger":
             import wandb
 
@@ -78,7 +86,8 @@ def run(cfg: DictConfig) -> Path:
     finally:
         close_logger(logger)
     print("\n" + md.read_text())
-    path = write_results(run_dir / "results.json", {"feature_source": feature_source, "records": records, "plot": str(plot),
+    path = write_results(run_dir / "results.json", {"feature_source": feature_source, "evaluation": description,
+                                                   "records": records, "plot": str(plot),
                                                    "config": OmegaConf.to_container(cfg, resolve=True)})
     print(f"plot: {plot}\nresults: {path}")
     return path

@@ -120,3 +120,26 @@ def test_seed_video_interval_basics():
     assert seed_video_interval(np.ones((3, 150)), groups) == (1.0, 1.0, 1.0)
     with pytest.raises(ValueError, match="seeds, windows"):
         seed_video_interval(np.ones(5), None)
+
+
+def test_evaluate_planning_reports_its_interval_and_variants():
+    from ddn_rl.evaluation.evaluate import PlanningOutcome, evaluate_planning
+    from ddn_rl.metrics.planning import miou
+
+    rng = np.random.default_rng(0)
+    gt = rng.integers(0, 30, size=(200, 3))
+    pred = np.where(rng.random((200, 3)) < 0.5, gt, rng.integers(0, 30, size=(200, 3)))
+    video = np.repeat(np.arange(40), 5)
+    out = PlanningOutcome(window=np.arange(200), task=np.zeros(200, dtype=int), gt=gt, pred=pred, video=video)
+    res = evaluate_planning(out, n_resamples=200)
+    assert res["interval"]["method"] == "videos" and res["interval"]["num_videos"] == 40
+    assert res["intervals"]["success_rate"] == list(bootstrap_interval((pred == gt).all(1).astype(float), n_resamples=200,
+                                                                       groups=video))
+    whole = miou(pred, gt, variant="batch")
+    assert res["metrics"]["miou/batch"] < whole  # batches of 32 pool fewer ids than one batch of 200
+    assert res["metric_variants"]["miou/batch_size"] == 32 and "id numbering" in res["metric_variants"]["miou/bitwise"]
+    assert evaluate_planning(out, n_resamples=50, miou_batch_size=None)["metrics"]["miou/batch"] == whole
+    no_video = PlanningOutcome(window=np.arange(200), task=np.zeros(200, dtype=int), gt=gt, pred=pred)
+    assert evaluate_planning(no_video, n_resamples=50)["interval"]["method"] == "windows"  # said, not hidden
+    kept = evaluate_planning(out, n_resamples=50, keep_per_window=True)
+    assert kept["per_window"]["success_rate"].shape == (200,) and (kept["video"] == video).all()

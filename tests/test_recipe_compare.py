@@ -42,6 +42,7 @@ def test_smoke_comparison_writes_both_tables(smoke_run):
         assert label in table2, label
     assert "Visual Ordering" not in table1 and "WLTDO" not in table2
     assert "T=3 SR" in table1 and "T=3 Hamming" in table2
+    assert "interval over training seeds and test videos" in text and "- Protocol: split" in text
     assert "wrote" in proc.stdout
 
 
@@ -66,7 +67,11 @@ def test_smoke_results_json_has_every_run_and_number(smoke_run):
     table = results["tables"]["planning"]["3"]
     assert set(table) == set(PLANNERS)
     mean, low, high = table["ddn"]["success_rate"]
-    assert mean == runs["ddn"]["planning"]["metrics"]["success_rate"] and low is None and high is None  # one seed: no interval
+    # one seed: the interval is the test-sampling error alone (bootstrap over videos), not missing
+    assert mean == pytest.approx(runs["ddn"]["planning"]["metrics"]["success_rate"]) and low <= mean <= high
+    assert results["evaluation"]["interval"]["method"] == "seeds+videos"
+    assert results["evaluation"]["protocol"]["split"].startswith("pdpp")
+    assert "per_window" not in runs["ddn"]["planning"] and runs["ddn"]["planning"]["interval"]["method"] == "videos"
     assert results["data"]["3"]["feature_source"] == "standin"
     assert results["model_configs"]["wltdo"]["latent_dim"] == 16  # the smoke overrides, read once at the start
     assert set(results["model_configs"]) == set(PLANNERS) | set(WALKERS)

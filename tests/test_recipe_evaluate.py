@@ -46,6 +46,26 @@ def test_evaluate_plans_every_test_window(trained):
     assert (out / "accuracy_by_step.png").stat().st_size > 0
 
 
+def test_evaluate_results_describe_themselves(trained, tmp_path):
+    base, cache, train_dir = trained
+    out = tmp_path / "described"
+    proc = run("evaluate.py", f"checkpoint={train_dir}", "walkthrough=false", "logger=none", "bootstrap_resamples=50",
+               f"data.cache_root={cache}", f"hydra.run.dir={out}")
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert "- Protocol: split pdpp" in proc.stdout and "bootstrap intervals over test videos" in proc.stdout
+    assert "mIoU (batch of 32)" in proc.stdout
+    results = json.loads((out / "results.json").read_text())
+    assert results["config"]["data"]["max_videos"] == 40  # the data actually used (the training run's), not the defaults
+    assert results["data"]["options_from"] == "training run config"
+    evaluation = results["evaluation"]
+    assert set(evaluation["protocol"]) >= {"split", "vocabulary", "time_rounding", "observation", "short_video", "features"}
+    assert evaluation["interval"]["method"] == "videos" and 0 < evaluation["interval"]["num_videos"] < results["planning"]["num_windows"]
+    assert evaluation["metric_variants"]["miou/batch_size"] == 32
+    row = json.loads((out / "predictions.jsonl").read_text().splitlines()[0])
+    assert {"task", "video", "segments", "steps", "seconds"} <= set(row)
+    assert len(row["seconds"]) == len(row["steps"]) == len(row["gt"]) and row["seconds"][0][0] <= row["seconds"][0][1]
+
+
 def test_evaluate_with_another_planner(trained, tmp_path):
     # the same weights planned with the paper's queue form and λ = 1; the planner used is recorded
     base, cache, train_dir = trained
@@ -85,4 +105,6 @@ def test_sweep_horizon_plots_each_system_and_horizon(trained):
     got = {(r["system"], r["horizon"]) for r in results["records"]}
     assert got == {("ddn", 3), ("ddn", 4), ("retrieval", 3), ("retrieval", 4)}
     assert (out / "horizon_sweep.png").stat().st_size > 0
-    assert "T = 4" in (out / "horizon_sweep.md").read_text()
+    md = (out / "horizon_sweep.md").read_text()
+    assert "T = 4" in md and "- Protocol: split" in md and "over test videos" in md
+    assert results["evaluation"]["interval"]["method"] == "videos" and "split" in results["evaluation"]["protocol"]

@@ -1,8 +1,9 @@
 """Evaluate a planning system on every window of a split, exactly once.
 
 :func:`collect_plans` plans each window (start = ``observation[:, 0]``, goal = ``goal_observation[:, 0]``)
-with ``system.plan`` and gathers ground truth and plans; :func:`evaluate_planning` scores them with every
-named metric of :mod:`ddn_rl.metrics.planning` and 90 % bootstrap intervals over windows.
+with ``system.plan`` and gathers ground truth, plans and each window's video (``episode``);
+:func:`evaluate_planning` scores them with every named metric of :mod:`ddn_rl.metrics.planning` and 90 %
+bootstrap intervals over test **videos** (all windows of a resampled video together; ``docs/metrics.md``).
 :func:`evaluate_walkthrough` shuffles the middle clips of each window with a seeded permutation, asks
 ``system.order`` to put them back, and scores the result with :mod:`ddn_rl.metrics.walkthrough`.
 
@@ -33,8 +34,12 @@ import numpy as np
 import torch
 
 from ddn_rl.data.queries import planning_query
-from ddn_rl.metrics.bootstrap import bootstrap_interval
-from ddn_rl.metrics.planning import PER_SAMPLE_METRIC_KEYS, accuracy_by_step, per_sample_metrics, planning_metrics
+from ddn_rl.metrics.bootstrap import INTERVAL_METHODS, bootstrap_interval, group_index
+from ddn_rl.metrics.planning import PER_SAMPLE_METRIC_KEYS, accuracy_by_step, miou, per_sample_metrics, planning_metrics
+
+#: PDPP's MIoU1 batch: its evaluation batch of 256 windows over 8 GPUs, i.e. 32 per GPU, in the
+#: shuffled order of its DistributedSampler.
+MIOU_BATCH_SIZE = 32
 from ddn_rl.metrics.walkthrough import hamming_distance, pairwise_accuracy, walkthrough_metrics
 
 
@@ -46,12 +51,13 @@ class PlanningOutcome:
     task: np.ndarray  # [N]
     gt: np.ndarray  # [N, T]
     pred: np.ndarray  # [N, T]
+    video: np.ndarray | None = None  # [N] the window's video (its ``episode``: index in the release); None if absent
 
 
 @torch.no_grad()
 def collect_plans(system, dataset, batch_size: int = 1024, device=None, extra_keys=()) -> PlanningOutcome:
     """Plan every window of ``dataset`` once and return ground truth and plans."""
-    windows, tasks, gts, preds = [], [], [], []
+    windows, tasks, gts, preds, videos = [], [], [], [], []
     was_training = getattr(system, "training", False)
     if hasattr(system, "eval"):
         system.eval()
@@ -69,31 +75,101 @@ def collect_plans(system, dataset, batch_size: int = 1024, device=None, extra_ke
             gts.append(batch["action"].long())
             windows.append(batch["window"][:, 0])
             tasks.append(batch["task"][:, 0])
+            if "episode" in batch.keys():
+                videos.append(batch["episode"][:, 0])
     finally:
         if was_training:
             system.train()
     if not preds:
         raise ValueError("the dataset has no windows to evaluate")
     cat = lambda xs: torch.cat(xs).numpy()  # noqa: E731
-    return PlanningOutcome(window=cat(windows), task=cat(tasks), gt=cat(gts), pred=cat(preds))
+    video = cat(videos) if len(videos) == len(preds) else None
+    return PlanningOutcome(window=cat(windows), task=cat(tasks), gt=cat(gts), pred=cat(preds), video=video)
 
 
-def evaluate_planning(outcome: PlanningOutcome, confidence: float = 0.9, n_resamples: int = 1000, seed: int = 0) -> dict:
-    """Every named metric, a bootstrap interval for each per-window metric, and accuracy by step."""
+def interval_groups(video, interval: str):
+    """``(groups, method)``: the bootstrap's resampling units for ``interval`` (``'videos'`` | ``'windows'``).
+
+    ``'videos'`` without video ids falls back to windows, and says so in ``method``.
+    """
+    if interval not in ("videos", "windows"):
+        raise ValueError(f"interval: {interval!r} is not one of 'videos', 'windows'")
+    if interval == "videos" and video is not None:
+        return np.asarray(video), "videos"
+    return None, "windows"
+
+
+def interval_record(method: str, confidence: float, n_resamples: int, groups, n: int) -> dict:
+    """What results files say about an interval: its method in words, level, resamples, units."""
+    return {
+        "method": method,
+        "description": INTERVAL_METHODS[method],
+        "confidence": confidence,
+        "n_resamples": int(n_resamples),
+        "num_videos": None if groups is None else group_index(groups, n)[1],
+        "num_windows": int(n),
+    }
+
+
+def metric_variants(miou_batch_size: int | None = MIOU_BATCH_SIZE, seed: int = 0) -> dict:
+    """How each named variant was computed (written next to the numbers; ``docs/metrics.md``)."""
+    batch = ("the whole split as one batch" if miou_batch_size is None else
+             f"batches of {miou_batch_size} windows in a random order (seed {seed}), averaged weighted by batch size "
+             "(PDPP's MIoU1: 256 per evaluation step over 8 GPUs = 32 per GPU, shuffled)")
+    return {
+        "success_rate": "every step right, mean over windows",
+        "mean_accuracy": "per-position accuracy over all N·T positions",
+        "mean_accuracy/macro_precision": "P3IV's mAcc: macro precision over labels in gt ∪ pred",
+        "miou": "set IoU per window, mean over windows (PDPP's MIoU2)",
+        "miou/batch": "set IoU of all ids pooled over " + batch,
+        "miou/batch_size": miou_batch_size,
+        "miou/bitwise": "bitwise AND/OR of the ids per window, mean over windows, on this vocabulary's 0-based ids "
+                        "(depends on the id numbering; not comparable with P3IV's or SCHEMA's numbers)",
+        "first_step_accuracy": "first action right", "last_step_accuracy": "last action right",
+    }
+
+
+def evaluate_planning(
+    outcome: PlanningOutcome,
+    confidence: float = 0.9,
+    n_resamples: int = 1000,
+    seed: int = 0,
+    interval: str = "videos",
+    miou_batch_size: int | None = MIOU_BATCH_SIZE,
+    keep_per_window: bool = False,
+) -> dict:
+    """Every named metric, a bootstrap interval for each per-window metric, and accuracy by step.
+
+    ``interval='videos'`` (default) resamples test videos (all windows of a video together, from
+    ``outcome.video``); ``'windows'`` resamples windows i.i.d. (understates the error). ``miou/batch`` is
+    computed over batches of ``miou_batch_size`` windows in a seeded random order (``None``: the whole
+    split as one batch). ``result["interval"]`` and ``result["metric_variants"]`` say how. With
+    ``keep_per_window`` the per-window values and video ids are kept under ``"per_window"`` and
+    ``"video"`` (numpy arrays; for aggregating over seeds, not for results files).
+    """
+    groups, method = interval_groups(outcome.video, interval)
     metrics = planning_metrics(outcome.pred, outcome.gt)
+    order = np.random.default_rng(seed).permutation(len(outcome.gt))
+    metrics["miou/batch"] = miou(outcome.pred[order], outcome.gt[order], variant="batch", batch_size=miou_batch_size)
     per_window = per_sample_metrics(outcome.pred, outcome.gt)
     intervals = {
-        key: list(bootstrap_interval(per_window[key], confidence=confidence, n_resamples=n_resamples, seed=seed))
+        key: list(bootstrap_interval(per_window[key], confidence=confidence, n_resamples=n_resamples, seed=seed, groups=groups))
         for key in PER_SAMPLE_METRIC_KEYS
     }
-    return {
+    out = {
         "metrics": metrics,
         "intervals": intervals,
         "confidence": confidence,
+        "interval": interval_record(method, confidence, n_resamples, groups, len(outcome.gt)),
+        "metric_variants": metric_variants(miou_batch_size, seed),
         "accuracy_by_step": accuracy_by_step(outcome.pred, outcome.gt).tolist(),
         "num_windows": int(outcome.gt.shape[0]),
         "horizon": int(outcome.gt.shape[1]),
     }
+    if keep_per_window:
+        out["per_window"] = per_window
+        out["video"] = groups
+    return out
 
 
 def walkthrough_clips(batch) -> torch.Tensor:
@@ -122,9 +198,11 @@ def order_shuffled_clips(system, batch, generator: torch.Generator, device=None)
 
 @torch.no_grad()
 def evaluate_walkthrough(
-    system, dataset, batch_size: int = 1024, seed: int = 0, confidence: float = 0.9, n_resamples: int = 1000, device=None
+    system, dataset, batch_size: int = 1024, seed: int = 0, confidence: float = 0.9, n_resamples: int = 1000, device=None,
+    interval: str = "videos", keep_per_window: bool = False,
 ) -> dict:
-    """Order the shuffled clips of every window; Hamming distance and pairwise accuracy with intervals.
+    """Order the shuffled clips of every window; Hamming distance and pairwise accuracy with intervals
+    (over videos by default, as :func:`evaluate_planning`).
 
     The system sees the clips as ``shuffled = clips[:, sigma]`` and returns ``perm`` (positions into the
     shuffled clips); the clip it puts at position k is originally ``sigma[perm[k]]``, which is scored
@@ -133,10 +211,15 @@ def evaluate_walkthrough(
     gen = torch.Generator().manual_seed(seed)
     if hasattr(system, "eval"):
         system.eval()
-    predicted = [order_shuffled_clips(system, batch, gen, device) for batch in dataset.iter_windows(batch_size)]
+    predicted, videos = [], []
+    for batch in dataset.iter_windows(batch_size):
+        predicted.append(order_shuffled_clips(system, batch, gen, device))
+        if "episode" in batch.keys():
+            videos.append(batch["episode"][:, 0])
     if not predicted:
         raise ValueError("the dataset has no windows to evaluate")
     pred = torch.cat(predicted).numpy()
+    groups, method = interval_groups(torch.cat(videos).numpy() if len(videos) == len(predicted) else None, interval)
     gt = np.broadcast_to(np.arange(pred.shape[1]), pred.shape)
     metrics = walkthrough_metrics(pred, gt)
     per_window = {
@@ -144,6 +227,12 @@ def evaluate_walkthrough(
         "pairwise_accuracy": pairwise_accuracy(pred, gt, per_sample=True),
     }
     intervals = {
-        k: list(bootstrap_interval(v, confidence=confidence, n_resamples=n_resamples, seed=seed)) for k, v in per_window.items()
+        k: list(bootstrap_interval(v, confidence=confidence, n_resamples=n_resamples, seed=seed, groups=groups))
+        for k, v in per_window.items()
     }
-    return {"metrics": metrics, "intervals": intervals, "confidence": confidence, "num_windows": int(pred.shape[0])}
+    out = {"metrics": metrics, "intervals": intervals, "confidence": confidence, "num_windows": int(pred.shape[0]),
+           "interval": interval_record(method, confidence, n_resamples, groups, pred.shape[0])}
+    if keep_per_window:
+        out["per_window"] = per_window
+        out["video"] = groups
+    return out

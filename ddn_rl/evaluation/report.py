@@ -3,7 +3,11 @@
 - :func:`metrics_table` renders ``{system: {metric: value or (value, low, high)}}`` as a Markdown
   table with cells like ``12.18 [10.9, 13.5]``.
 - :func:`write_predictions` writes one row per window (id, ground truth ids and names, plan ids and
-  names, correct?) as JSON Lines (``.jsonl``) or CSV (``.csv``), atomically.
+  names, correct?, and where the window lies: task, video, step positions, seconds) as JSON Lines
+  (``.jsonl``) or CSV (``.csv``), atomically.
+- :func:`describe_evaluation` is the block every table and results file carries: the data protocol
+  (split, vocabulary, rounding, step order, observation window, short videos, features), the interval
+  method and how each metric variant was computed.
 - :func:`write_results` writes a results dict as JSON atomically, after turning numpy scalars and
   arrays, tuples and NaN (-> ``null``) into plain JSON.
 
@@ -30,6 +34,8 @@ from ddn_rl.utils.io import atomic_path, atomic_write_json
 
 __all__ = [
     "DEFAULT_LABELS",
+    "describe_evaluation",
+    "evaluation_note",
     "percent",
     "percent1",
     "plain",
@@ -198,8 +204,12 @@ def write_predictions(
     pred: Any,
     action_names: Sequence[str] | Mapping[int, str],
     format: str | None = None,
+    window_info: Sequence[Mapping[str, Any]] | None = None,
 ) -> Path:
     """Write one record per window: id, ground-truth ids and names, plan ids and names, correct?
+
+    ``window_info`` (one mapping per window, e.g. from :func:`ddn_rl.data.curation.describe_windows`:
+    ``task``, ``video``, ``segments``, ``steps``, ``seconds``) is added to each record.
 
     ``format`` is ``"jsonl"`` or ``"csv"`` (default: from the suffix; ``.jsonl``/``.json`` -> JSON
     Lines, ``.csv`` -> CSV). In CSV, ids are space-separated and names ``" ; "``-separated. ``correct``
@@ -232,11 +242,15 @@ def write_predictions(
     ids = list(window_ids.tolist() if hasattr(window_ids, "tolist") else window_ids)
     if len(ids) != len(g):
         raise ValueError(f"write_predictions: {len(ids)} window ids for {len(g)} windows")
+    if window_info is not None and len(window_info) != len(g):
+        raise ValueError(f"write_predictions: {len(window_info)} window_info rows for {len(g)} windows")
+    extra_keys = list(dict.fromkeys(k for row in (window_info or []) for k in row))
     records = []
-    for wid, gi, pi in zip(ids, g.tolist(), p.tolist()):
+    for i, (wid, gi, pi) in enumerate(zip(ids, g.tolist(), p.tolist())):
         records.append(
             {
                 "window": _scalar(wid),
+                **({k: to_jsonable(window_info[i].get(k)) for k in extra_keys} if window_info is not None else {}),
                 "gt": gi,
                 "gt_names": [_name_of(action_names, a) for a in gi],
                 "plan": pi,
@@ -253,11 +267,12 @@ def write_predictions(
         else:
             buf = io.StringIO()
             writer = csv.writer(buf)
-            writer.writerow(["window", "gt", "gt_names", "plan", "plan_names", "correct", "n_correct"])
+            writer.writerow(["window", *extra_keys, "gt", "gt_names", "plan", "plan_names", "correct", "n_correct"])
             for rec in records:
                 writer.writerow(
                     [
                         rec["window"],
+                        *(json.dumps(rec[k]) if isinstance(rec[k], (list, dict)) else rec[k] for k in extra_keys),
                         " ".join(map(str, rec["gt"])),
                         " ; ".join(rec["gt_names"]),
                         " ".join(map(str, rec["plan"])),
@@ -269,6 +284,39 @@ def write_predictions(
             with open(tmp, "w", encoding="utf-8", newline="") as f:
                 f.write(buf.getvalue())
     return path
+
+
+def describe_evaluation(protocol: Mapping[str, str] | None, interval: Mapping[str, Any] | None = None,
+                        variants: Mapping[str, Any] | None = None) -> dict:
+    """The self-description stored in results files: ``{"protocol", "interval", "metric_variants"}``."""
+    return {"protocol": dict(protocol or {}), "interval": dict(interval or {}), "metric_variants": dict(variants or {})}
+
+
+def evaluation_note(description: Mapping[str, Any], variants: Sequence[str] = ("miou/batch", "miou/bitwise")) -> str:
+    """``describe_evaluation``'s dict as Markdown lines for the head of a table.
+
+    Examples:
+        >>> d = describe_evaluation({"split": "pdpp", "features": "stand-in"}, {"description": "bootstrap over videos",
+        ...                         "confidence": 0.9}, {"miou/batch": "batches of 32"})
+        >>> print(evaluation_note(d))
+        - Protocol: split pdpp; features stand-in
+        - Intervals: 90 % bootstrap over videos
+        - mIoU (batch): batches of 32
+    """
+    lines = []
+    protocol = description.get("protocol") or {}
+    if protocol:
+        lines.append("- Protocol: " + "; ".join(f"{k.replace('_', ' ')} {v}" for k, v in protocol.items()))
+    interval = description.get("interval") or {}
+    if interval:
+        level = f"{int(round(100 * float(interval['confidence'])))} % " if interval.get("confidence") is not None else ""
+        units = f" ({interval['num_videos']} videos, {interval['num_windows']} windows)" if interval.get("num_videos") else ""
+        lines.append(f"- Intervals: {level}{interval.get('description', interval.get('method', ''))}{units}")
+    known = description.get("metric_variants") or {}
+    for key in variants:
+        if key in known:
+            lines.append(f"- {DEFAULT_LABELS.get(key, key)}: {known[key]}")
+    return "\n".join(lines)
 
 
 def to_jsonable(obj: Any) -> Any:
