@@ -19,6 +19,7 @@ from ddn_rl.training.checkpoint import (
     CheckpointError,
     load_checkpoint,
     load_system,
+    payload_checksums,
     save_checkpoint,
 )
 from ddn_rl.training.synthetic import SyntheticWindows
@@ -153,7 +154,8 @@ def test_bad_checkpoints_are_refused(tmp_path):
         load_checkpoint(evil)
     # a checkpoint whose weights do not fit its system
     broken = load_checkpoint(good)
-    broken["model"].pop(next(iter(broken["model"])))
+    broken["model"].pop(next(k for k in broken["model"] if k.endswith(".weight")))
+    broken["checksums"] = payload_checksums(broken)  # a consistent file, not a damaged one
     torch.save(broken, tmp_path / "broken.pt")
     with pytest.raises(CheckpointError, match="do not fit"):
         load_system(tmp_path / "broken.pt")

@@ -3,11 +3,14 @@
 A checkpoint is a dict of tensors, numbers, strings, lists and dicts only (nothing that unpickles to
 code): the system's name, its resolved config, ``obs_dim`` / ``num_actions`` / ``horizon``, the digest
 of the data it was trained on, the format version, the weights, and for resuming the optimiser,
-scheduler and RNG states, the epoch, the history and the model-selection state.
+scheduler and RNG states, the epoch, the history and the model-selection state. Since format 2 it also
+holds ``checksums``: a SHA-256 of the weights and one of everything else (epoch, optimiser, history ...).
 
 - :func:`save_checkpoint` writes it atomically (temp file + rename: a kill leaves the old file).
 - :func:`load_checkpoint` reads it and refuses, with a :class:`CheckpointError` naming the file, a
-  truncated or foreign file and one from a newer format.
+  truncated, foreign or malformed file, one from a newer format, and one whose weights or state do not
+  match their recorded checksums (flipped bytes).
+- :func:`check_best` checks that a run's ``best.pt`` holds the epoch the run recorded as its best.
 - :func:`load_system` rebuilds the registered system and loads its weights.
 - :func:`check_compatible` refuses to resume a checkpoint from another model, config or dataset.
 
@@ -37,8 +40,8 @@ import torch
 
 from ddn_rl.utils.io import atomic_save
 
-#: bump when the layout changes; older readers refuse newer files
-FORMAT_VERSION = 1
+#: bump when the layout changes; older readers refuse newer files (2: ``checksums`` of weights and state)
+FORMAT_VERSION = 2
 KIND = "ddn_rl.training.checkpoint"
 
 
@@ -80,6 +83,46 @@ def dataset_digest(dataset) -> str | None:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def _feed(h, obj) -> None:
+    """Feed a canonical encoding of ``obj`` (what a checkpoint may hold) to the hash ``h``."""
+    if isinstance(obj, torch.Tensor):
+        t = obj.detach().cpu().contiguous()
+        h.update(f"t{t.dtype}{tuple(t.shape)}|".encode())
+        if t.numel():
+            h.update(t.reshape(-1).view(torch.uint8).numpy())
+    elif isinstance(obj, dict):
+        h.update(f"d{len(obj)}|".encode())
+        for key in sorted(obj, key=lambda k: (type(k).__name__, str(k))):
+            _feed(h, key)
+            _feed(h, obj[key])
+    elif isinstance(obj, (list, tuple)):
+        h.update(f"l{len(obj)}|".encode())
+        for item in obj:
+            _feed(h, item)
+    elif obj is None or isinstance(obj, bool):
+        h.update(f"c{obj}|".encode())
+    elif isinstance(obj, int):
+        h.update(f"i{obj}|".encode())
+    elif isinstance(obj, float):
+        h.update(f"f{obj.hex()}|".encode())
+    elif isinstance(obj, str):
+        data = obj.encode("utf-8", "surrogatepass")
+        h.update(f"s{len(data)}|".encode() + data)
+    elif isinstance(obj, bytes):
+        h.update(f"b{len(obj)}|".encode() + obj)
+    else:  # anything else torch's weights-only loader lets through (e.g. torch.dtype, torch.Size)
+        h.update(f"o{type(obj).__name__}:{obj!r}|".encode())
+
+
+def payload_checksums(payload: Mapping[str, Any]) -> dict[str, str]:
+    """SHA-256 of the weights (``payload['model']``) and of everything else but ``checksums``."""
+    weights = hashlib.sha256()
+    _feed(weights, payload.get("model"))
+    state = hashlib.sha256()
+    _feed(state, {k: v for k, v in payload.items() if k not in ("model", "checksums")})
+    return {"weights": weights.hexdigest(), "state": state.hexdigest()}
+
+
 def save_checkpoint(
     path: str | os.PathLike,
     system,
@@ -106,11 +149,34 @@ def save_checkpoint(
         "train_config": json.loads(json.dumps(dict(train_config or {}))),
         "extra": dict(extra or {}),
     }
+    payload["checksums"] = payload_checksums(payload)
     return atomic_save(path, lambda tmp: torch.save(payload, tmp))
 
 
+def _check_layout(path: Path, payload: Mapping[str, Any]) -> None:
+    """The fields every reader uses must have the types :func:`save_checkpoint` writes."""
+    def bad(what):
+        raise CheckpointError(f"checkpoint {path}: malformed, {what}")
+
+    ident = payload["system"]
+    if not isinstance(ident, dict):
+        bad(f"'system' is a {type(ident).__name__}, not a dict")
+    for key, kind in (("name", str), ("config", dict), ("obs_dim", int), ("num_actions", int), ("horizon", int)):
+        if not isinstance(ident.get(key), kind) or isinstance(ident.get(key), bool):
+            bad(f"system.{key} is {ident.get(key)!r}")
+    model = payload["model"]
+    if not isinstance(model, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in model.items()):
+        bad("'model' is not a dict of named tensors")
+    if not isinstance(payload["epoch"], int) or isinstance(payload["epoch"], bool) or payload["epoch"] < -1:
+        bad(f"epoch is {payload['epoch']!r}")
+    for key, kind in (("extra", dict), ("train_config", dict), ("rng", dict)):
+        if payload.get(key) is not None and not isinstance(payload[key], kind):
+            bad(f"'{key}' is a {type(payload[key]).__name__}, not a {kind.__name__}")
+
+
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Read a checkpoint with ``weights_only=True`` and check that it is a complete, known-format one."""
+    """Read a checkpoint with ``weights_only=True`` and check that it is a complete, known-format one
+    whose weights and state match their recorded checksums (format 2; format 1 files have none)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path}: no such file")
@@ -118,7 +184,11 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, OSError, ValueError) as err:
         raise CheckpointError(
-            f"checkpoint {path}: cannot be read (truncated, corrupted, or not a ddn_rl checkpoint): {err}"
+            f"checkpoint {path}: cannot be read (truncated, corrupted, or not a ddn_rl checkpoint): {_one_line(err)}"
+        ) from None
+    except Exception as err:  # noqa: BLE001 - e.g. a text file: the legacy unpickler's KeyError on its first byte
+        raise CheckpointError(
+            f"checkpoint {path}: cannot be read (not a torch checkpoint: {type(err).__name__} {_one_line(err)})"
         ) from None
     if not isinstance(payload, dict) or payload.get("kind") != KIND:
         raise CheckpointError(f"checkpoint {path}: not a ddn_rl training checkpoint")
@@ -131,23 +201,73 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     missing = [k for k in ("system", "model", "epoch") if k not in payload]
     if missing:
         raise CheckpointError(f"checkpoint {path}: incomplete, missing {missing}")
+    _check_layout(path, payload)
+    recorded = payload.get("checksums")
+    if version >= 2 or recorded is not None:
+        if not (isinstance(recorded, dict) and isinstance(recorded.get("weights"), str) and isinstance(recorded.get("state"), str)):
+            raise CheckpointError(f"checkpoint {path}: format {version} but no checksums of its weights and state")
+        actual = payload_checksums(payload)
+        for part, what in (("weights", "its weights"), ("state", "its training state (epoch, optimiser, history)")):
+            if actual[part] != recorded[part]:
+                raise CheckpointError(f"checkpoint {path}: checksum mismatch in {what} (the file is damaged); refusing it")
     return payload
 
 
-def load_system(path: str | os.PathLike, map_location: str | torch.device = "cpu"):
-    """Rebuild the registered system a checkpoint was written from, with its weights."""
+def _one_line(err: BaseException) -> str:
+    return " ".join(str(err).split())[:300]
+
+
+def held_epoch(payload: Mapping[str, Any]) -> int:
+    """The 1-based epoch whose weights a checkpoint holds (``history[i]['epoch']``, ``best['epoch']``)."""
+    return int(payload["epoch"]) + 1
+
+
+def recorded_best(payload: Mapping[str, Any]) -> int | None:
+    """The best epoch (1-based) a checkpoint's model-selection record names, or None."""
+    best = (payload.get("extra") or {}).get("best")
+    if isinstance(best, dict) and isinstance(best.get("epoch"), int) and not isinstance(best.get("epoch"), bool):
+        return int(best["epoch"])
+    return None
+
+
+def check_best(best_path: str | os.PathLike, best_payload: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Load ``best_path`` (verified) and check it holds the best epoch its run recorded; return its payload.
+
+    The record is the model-selection state of the run's ``last.pt`` next to it (verified too), when
+    there is one. A ``best.pt`` that holds another epoch (e.g. the run was killed while copying the new
+    best over it) is refused with a :class:`CheckpointError` saying which file holds the recorded
+    epoch; ``resume=<run>`` repairs such a run.
+    """
+    best_path = Path(best_path)
+    payload = dict(best_payload) if best_payload is not None else load_checkpoint(best_path)
+    last_path = best_path.parent / "last.pt"
+    if not last_path.is_file() or last_path.resolve() == best_path.resolve():
+        return payload
+    last = load_checkpoint(last_path)
+    held, want = held_epoch(payload), recorded_best(last)
+    if want is not None and want != held:
+        where = f"; {last_path} holds epoch {want}" if held_epoch(last) == want else ""
+        raise CheckpointError(f"checkpoint {best_path}: holds epoch {held} but {last_path} records best epoch {want}"
+                              f"{where} (run killed while copying its best?); resume the run to repair it")
+    return payload
+
+
+def load_system(path: str | os.PathLike, map_location: str | torch.device = "cpu", payload: Mapping[str, Any] | None = None):
+    """Rebuild the registered system a checkpoint was written from, with its weights (``payload``: the
+    checkpoint already read by :func:`load_checkpoint`, not read again)."""
     from ddn_rl.systems.base import build_system
 
-    payload = load_checkpoint(path, map_location=map_location)
+    if payload is None:
+        payload = load_checkpoint(path, map_location=map_location)
     ident = payload["system"]
     try:
         system = build_system(ident["name"], ident["obs_dim"], ident["num_actions"], ident["horizon"], config=ident["config"])
-    except (KeyError, ValueError) as err:
-        raise CheckpointError(f"checkpoint {path}: cannot rebuild its system: {err}") from None
+    except (KeyError, ValueError, TypeError) as err:
+        raise CheckpointError(f"checkpoint {path}: cannot rebuild its system: {_one_line(err)}") from None
     try:
         system.load_state_dict(payload["model"])
     except RuntimeError as err:
-        raise CheckpointError(f"checkpoint {path}: weights do not fit system {ident['name']!r}: {err}") from None
+        raise CheckpointError(f"checkpoint {path}: weights do not fit system {ident['name']!r}: {_one_line(err)}") from None
     return system.to(map_location)
 
 

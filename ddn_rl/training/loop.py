@@ -60,6 +60,7 @@ from ddn_rl.training.checkpoint import (
     CheckpointError,
     check_compatible,
     dataset_digest,
+    held_epoch,
     load_checkpoint,
     save_checkpoint,
 )
@@ -256,6 +257,44 @@ def evaluate_windows(system, data, batch_size: int = 256, with_loss: bool = True
     return metrics
 
 
+def validation_metric_names(system, val_data=None, batch_size: int = 8) -> set[str]:
+    """The names :func:`evaluate_windows` returns for ``system`` (its loss entries from one ``val_data``
+    batch, computed without gradients and without touching any random state)."""
+    from ddn_rl.metrics import planning_metrics, walkthrough_metrics
+
+    if getattr(system, "supports_planning", True):
+        h = max(1, int(getattr(system, "horizon", 1) or 1))
+        names = set(planning_metrics(torch.zeros(1, h, dtype=torch.long), torch.zeros(1, h, dtype=torch.long)))
+    else:
+        order = torch.arange(4).expand(2, 4).numpy()
+        names = set(walkthrough_metrics(order, order))
+    names.add("windows")
+    if system.trainable and val_data is not None:
+        names.add("loss")
+        batch = next(iter(val_data.iter_windows(batch_size)), None)
+        if batch is not None:
+            was_training = system.training
+            devices = [system.device] if system.device.type == "cuda" else []
+            try:
+                with torch.random.fork_rng(devices=devices), torch.no_grad():
+                    system.eval()
+                    names.update(flatten_metrics({k: v.float() for k, v in system.loss(batch.to(system.device)).items()}))
+            finally:
+                system.train(was_training)
+    return names
+
+
+def check_selection(system, val_data, cfg: Mapping[str, Any]) -> None:
+    """``optim.selection`` must name validation metrics (checked before the first epoch, not after it)."""
+    static = validation_metric_names(system)
+    if all(key.lstrip("-") in static for key in cfg["selection"]):
+        return
+    names = validation_metric_names(system, val_data)
+    unknown = [key for key in cfg["selection"] if key.lstrip("-") not in names]
+    if unknown:
+        raise ValueError(f"optim.selection: {unknown} not validation metric(s); available: {sorted(names)}")
+
+
 def _score(metrics: Mapping[str, Any], selection: list[str]) -> tuple[float, ...]:
     out = []
     for key in selection:
@@ -290,6 +329,44 @@ def _restore_rank_state(state: dict, generator, data) -> None:
 
 def _atomic_copy(src: Path, dst: Path) -> None:
     atomic_save(dst, lambda tmp: shutil.copyfile(src, tmp))
+
+
+def _restore_best(best: Mapping[str, Any], best_path: Path, resume: Path, payload: Mapping[str, Any]) -> None:
+    """Make ``best_path`` hold the best epoch a resumed checkpoint records, or raise :class:`CheckpointError`.
+
+    A run killed between writing ``last.pt`` (which records the new best) and copying it over
+    ``best.pt`` leaves the previous best there; the right weights are then in the resumed file itself
+    (or in the recorded ``best.pt`` of another run directory). Every candidate is verified
+    (checksums) before it is used or copied.
+    """
+    want = int(best["epoch"])
+    seen: list[str] = []
+    candidates = [(best_path, None)]
+    if best.get("path"):
+        candidates.append((Path(best["path"]), None))
+    candidates.append((resume, payload))
+    done: set[Path] = set()
+    for path, loaded in candidates:
+        if not path.is_file() or path.resolve() in done:
+            continue
+        done.add(path.resolve())
+        try:
+            held = held_epoch(loaded if loaded is not None else load_checkpoint(path))
+        except CheckpointError as err:
+            log.warning("%s", err)
+            seen.append(f"{path} is damaged")
+            continue
+        if held != want:
+            seen.append(f"{path} holds epoch {held}")
+            continue
+        if path.resolve() != best_path.resolve():
+            if seen:
+                log.warning("best checkpoint repaired: %s holds the recorded best epoch %d, copied to %s (%s)",
+                            path, want, best_path, "; ".join(seen))
+            _atomic_copy(path, best_path)
+        return
+    raise CheckpointError(f"checkpoint {resume}: records best epoch {want}, but no file holds it ({'; '.join(seen) or 'no best.pt'}); "
+                          "cannot resume with a best checkpoint that does not match its record")
 
 
 def _loss_sum(entries: Mapping[str, torch.Tensor]) -> torch.Tensor:
@@ -344,6 +421,8 @@ def train_system(
     cfg = resolve_optim(optim)
     if not getattr(system, "supports_planning", True) and cfg["selection"] == OPTIM_DEFAULTS["selection"]:
         cfg["selection"] = list(WALKTHROUGH_SELECTION)
+    if val_data is not None and system.trainable:
+        check_selection(system, val_data, cfg)
     ctx = ddist.current_context()
     run_dir = Path(run_dir)
     ckpt_dir = run_dir / "checkpoints"
@@ -381,6 +460,7 @@ def train_system(
     if hasattr(train_data, "set_rng"):
         train_data.set_rng(generator)
 
+    resumed_batch = None
     if resume is not None:
         payload = load_checkpoint(resume, map_location="cpu")
         check_compatible(payload, system, digest, cfg, path=resume)
@@ -406,9 +486,9 @@ def train_system(
                 restore_rng_state(ranks[0])
             generator.manual_seed(hash((seed, ctx.rank, payload["epoch"])) % 2**63)
         start_epoch = int(payload["epoch"]) + 1
-        old_best = Path(best["path"]) if best and best.get("path") else None
-        if ctx.is_main and old_best is not None and old_best.is_file() and old_best.resolve() != best_path.resolve():
-            _atomic_copy(old_best, best_path)
+        resumed_batch = extra.get("global_batch")
+        if ctx.is_main and best is not None:
+            _restore_best(best, best_path, Path(resume), payload)
         if best is not None:
             best["path"] = str(best_path)
         log.info("resumed from %s at epoch %d", resume, start_epoch)
@@ -423,6 +503,7 @@ def train_system(
         bar = tqdm(total=None, desc="train", dynamic_ncols=True, leave=True)
 
     num_windows = int(train_data.num_windows)
+    global_batch = None  # windows per optimisation step over all ranks, recorded in every checkpoint
     epoch = start_epoch - 1
     for epoch in range(start_epoch, epochs):
         system.train()
@@ -436,6 +517,13 @@ def train_system(
                 batch = batch.to(device, non_blocking=True)
             if steps is None:
                 steps = max(1, math.ceil(num_windows / (batch.shape[0] * ctx.world_size)))
+            if global_batch is None:
+                global_batch = int(batch.shape[0]) * ctx.world_size
+                if resumed_batch is not None and int(resumed_batch) != global_batch:
+                    raise CheckpointError(
+                        f"checkpoint {resume}: was trained with batch_size {resumed_batch}, this run samples {global_batch} "
+                        f"windows per step; resume with batch_size={resumed_batch} (the epoch length, the sampling order "
+                        "and the schedule depend on it)")
             if bar is not None and bar.total is None:
                 bar.reset(total=(epochs - start_epoch) * steps)
             entries = train_step(model, optimizer, batch, cfg["grad_clip"])
@@ -486,7 +574,8 @@ def train_system(
 
         rng_states = ddist.all_gather_objects(_rank_state(generator, train_data))
         if ctx.is_main:
-            extra = {"history": history, "best": best, "stale": stale, "last_val": last_val}
+            extra = {"history": history, "best": best, "stale": stale, "last_val": last_val,
+                     "global_batch": global_batch, "seed": int(seed)}
             save_checkpoint(
                 last_path, system, data_digest=digest, optimizer=optimizer, scheduler=scheduler,
                 rng={"ranks": rng_states}, epoch=epoch, train_config=cfg, extra=extra,
