@@ -15,9 +15,11 @@ key                                 definition
 ``mean_accuracy``                   per-step accuracy over all N·T positions (default)
 ``mean_accuracy/macro_precision``   P3IV's "accuracy": macro-averaged precision over positions
 ``miou``                            per-window set IoU, averaged over windows (default)
-``miou/batch``                      one set IoU over all ids of a batch (PlaTe, PDPP's MIoU1)
+``miou/batch``                      one set IoU over all ids of a batch (PlaTe, PDPP's MIoU1);
+                                    depends on the batch size (the evaluation records it)
 ``miou/bitwise``                    ``(pred & gt).sum() / (pred | gt).sum()`` per window, averaged
-                                    (P3IV, SCHEMA headline numbers; *not* a set IoU)
+                                    (the formula of P3IV's and SCHEMA's headline numbers; *not* a set
+                                    IoU, and its value depends on the id numbering)
 ``first_step_accuracy``             accuracy of the first action
 ``last_step_accuracy``              accuracy of the last action
 ==================================  ==========================================================
@@ -230,7 +232,9 @@ def miou(
     """Intersection over union of predicted and ground-truth actions, in three named variants.
 
     ``variant="per_sample"`` (default): for each window ``|set(pred) ∩ set(gt)| / |set(pred) ∪ set(gt)|``,
-    averaged over windows (PDPP's MIoU2, SCHEMA's ``accuracy()``). Order-free and repeat-free.
+    averaged over windows (PDPP's MIoU2). Order-free and repeat-free. (SCHEMA's non-Viterbi
+    ``accuracy()`` is a different quantity: its sets are never cleared between windows, so window i scores
+    the pooled ids of windows 0…i of the batch; it is not implemented.)
 
     ``variant="batch"``: one set IoU over *all* ids of a batch — the set of every action predicted
     anywhere in the batch against the set of every ground-truth action of the batch (PlaTe; PDPP's
@@ -243,8 +247,10 @@ def miou(
     bitwise AND/OR of the integer ids, averaged over windows. This is ``acc_iou(pred, gt,
     aggregate=False).mean()`` of the P3IV and SCHEMA releases, the form behind their headline mIoU.
     It is **not** a set IoU: ``[1, 2, 3]`` vs ``[3, 2, 1]`` gives ``(1 + 2 + 1) / (3 + 2 + 3) = 0.5``
-    although the sets are equal, and the value depends on how ids are numbered; ``id_offset`` is added
-    to both sides first (P3IV numbers actions from 1, so ``id_offset=1`` reproduces it on 0-based ids).
+    although the sets are equal, and the value depends on how ids are numbered. ``id_offset`` is added to
+    both sides first; it does **not** make the value comparable with P3IV's or SCHEMA's: their ids
+    follow their own numberings (P3IV 1…105 in its own order, SCHEMA 0…132 over task steps from its
+    ``crosstask_idices.json``), so reproducing their numbers needs their id map, not an offset.
     A window whose ids are all 0 on both sides has union 0 and scores 1 (the releases' ε gives 1 too).
 
     Examples:
