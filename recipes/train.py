@@ -93,9 +93,10 @@ def make_resume_path(resume):
 
 
 def run(cfg: DictConfig) -> Path | None:
-    from ddn_rl.training import train_system
+    from ddn_rl.training import resolve_optim, train_system
     from ddn_rl.training.distributed import init_distributed, shutdown_distributed
     from ddn_rl.training.logging import close_logger, log_text, make_logger
+    from ddn_rl.training.rundir import claim_run_dir
     from ddn_rl.training.seeding import seed_everything
     from ddn_rl.utils.io import atomic_write_json
     from ddn_rl.utils.recipe import make_device
@@ -106,8 +107,15 @@ def run(cfg: DictConfig) -> Path | None:
     resolved = OmegaConf.to_container(cfg, resolve=True)
     device = make_device(cfg.device)
     ctx = init_distributed(device)
+    lock = None
     try:
         resume = make_resume_path(cfg.resume)
+        if ctx.is_main:  # this run owns its directory (already claimed by the hydra callback: a no-op then)
+            lock = claim_run_dir(run_dir, resolved, resume=resume)
+        for key in ("seed", "batch_size", "epochs"):
+            if isinstance(cfg[key], bool) or not isinstance(cfg[key], int) or cfg[key] < (1 if key == "batch_size" else 0):
+                raise ValueError(f"{key}: expected an integer >= {1 if key == 'batch_size' else 0}, got {cfg[key]!r}")
+        resolve_optim({**OmegaConf.to_container(cfg.optim, resolve=True), "epochs": int(cfg.epochs)})  # fail before the data
         seed_everything(int(cfg.seed))
         t0 = time.perf_counter()
         train, val = make_datasets(cfg, ctx)
@@ -160,6 +168,8 @@ def run(cfg: DictConfig) -> Path | None:
         print(f"results: {path}")
         return path
     finally:
+        if lock is not None:
+            lock.release()
         shutdown_distributed()
 
 

@@ -73,6 +73,9 @@ def test_resume_continues_and_mismatches_are_refused(recipe, smoke_run, cache_ro
     path = recipe.run(compose(f"data.cache_root={cache_root}", "epochs=2", f"resume={run_dir}"))
     results = json.loads(path.read_text())
     assert results["epochs_run"] == 2 and results["resumed_from"].endswith("last.pt")
+    fresh = tmp_path / "refused"  # each refused run in a fresh directory (tmp_path now holds a run's files)
+    fresh.mkdir()
+    monkeypatch.chdir(fresh)
     with pytest.raises(ValueError, match="model.name|name"):
         recipe.run(compose(f"data.cache_root={cache_root}", "model=ddn_no_t", f"resume={run_dir}"))
     truncated = tmp_path / "truncated.pt"
