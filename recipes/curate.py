@@ -33,8 +33,7 @@ def make_dataset(cfg: DictConfig):
                              progress=bool(cfg.get("progress", True)))
 
 
-@hydra.main(config_path="../configs", config_name="curate", version_base="1.3")
-def main(cfg: DictConfig) -> None:
+def run(cfg: DictConfig) -> None:
     from ddn_rl.data.curation import format_report
 
     t0 = time.perf_counter()
@@ -56,6 +55,13 @@ def main(cfg: DictConfig) -> None:
     print(f"features: {report['features_description']}")
     print(f"cache: {dataset.cache_path}")
     print(f"report: {dataset.cache_path / 'report.json'}  ({time.perf_counter() - t0:.1f} s)")
+
+
+@hydra.main(config_path="../configs", config_name="curate", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    from _cli import run_or_exit  # recipes/_cli.py, next to this script: bad input is one line and exit 2
+
+    run_or_exit(run, cfg, log)
 
 
 if __name__ == "__main__":

@@ -26,10 +26,12 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
+import errno
 import hashlib
 import logging
 import math
 import os
+import re
 from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -601,6 +603,47 @@ def describe_windows(
     return out
 
 
+def storage_bytes(rows: int, window: ObservationWindow, keep_frames: bool) -> int:
+    """Bytes of one split's memory-mapped trajectories (``rows`` steps) and its window list."""
+    per_row = 2 * window.obs_dim * 4 + 3 * 8 + 3 + 8  # observations, action/task/episode, done flags, start
+    if keep_frames:
+        per_row += 2 * window.frames * FEATURE_DIM * 4
+    return rows * per_row
+
+
+def _check_free_space(out_dir: Path, plans, window: ObservationWindow, keep_frames: bool, horizon: int) -> None:
+    """Refuse, before anything is written, a curation the disk under ``out_dir`` has no room for."""
+    import shutil
+
+    from ..utils.io import DiskSpaceError
+
+    need = {s: storage_bytes(sum(p.rows for p in plans[s]), window, keep_frames) for s in SPLITS}
+    total = sum(need.values()) + (1 << 20)  # + report, meta, manifest
+    probe = out_dir.parent  # the cache folder (out_dir: the temporary build folder in it)
+    free = shutil.disk_usage(out_dir if out_dir.exists() else probe).free
+    if free < total:
+        mib = 1 / (1 << 20)
+        parts = ", ".join(f"{s} {need[s] * mib:.1f}" for s in SPLITS if need[s])
+        raise DiskSpaceError(f"{probe}: not enough free disk space to curate T={horizon}: needs {total * mib:.1f} MiB "
+                             f"({parts}), {free * mib:.1f} MiB free; free some space or set data.cache_root to another disk")
+
+
+def _reserve(folder: Path) -> None:
+    """Allocate the disk blocks of every memory-mapped file under ``folder`` (``posix_fallocate``)."""
+    for path in folder.rglob("*.memmap"):
+        size = path.stat().st_size
+        if not size or not hasattr(os, "posix_fallocate"):
+            continue
+        fd = os.open(path, os.O_RDWR)
+        try:
+            os.posix_fallocate(fd, 0, size)
+        except OSError as err:
+            if err.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):
+                raise OSError(err.errno, err.strerror, str(path)) from None
+        finally:
+            os.close(fd)
+
+
 def curate(
     release: CrossTaskRelease,
     config: CurationConfig,
@@ -627,11 +670,20 @@ def curate(
     # ---- plan: which videos are kept, how many rows each --------------------------------------------
     splits, notes, plans, counts, longest = _plan_videos(release, config, horizon, source)
     total_windows = sum(p.rows - horizon + 1 for ps in plans.values() for p in ps)
+    selected = sum(len(v) for v in splits.values())
+    no_features = sum(c["videos_dropped"]["no_feature_file"] for per_task in counts.values() for c in per_task.values())
+    if total_windows == 0 and selected and no_features == selected:
+        raise MissingFeaturesError(
+            f"{getattr(source, 'folder', None) or source.describe()}: no video had features: none of the {selected} "
+            "selected videos has a feature file (data.missing_features=skip dropped every one); check data.features_root"
+        )
     if total_windows == 0:
         raise ConfigError(
             f"horizon: {horizon} is longer than any video allows (the longest selected video has {longest} steps; "
-            f"short_video={config.short_video!r}, {sum(len(v) for v in splits.values())} videos in the splits)"
+            f"short_video={config.short_video!r}, {selected} videos in the splits"
+            + (f", {no_features} of them skipped for missing features)" if no_features else ")")
         )
+    _check_free_space(out_dir, plans, window, config.keep_frames, horizon)
 
     # ---- allocate the memory-mapped trajectories -------------------------------------------------------
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -654,7 +706,14 @@ def curate(
             shape = (rows, window.frames, FEATURE_DIM)
             fields["observation_frames"] = torch.zeros((), dtype=torch.float32).expand(*shape)
             fields[("next", "observation_frames")] = torch.zeros((), dtype=torch.float32).expand(*shape)
-        storages[split] = TensorDict(fields, batch_size=[rows]).memmap_like(out_dir / split)
+        try:
+            storages[split] = TensorDict(fields, batch_size=[rows]).memmap_like(out_dir / split)
+        except RuntimeError as err:  # torch.from_file: "unable to resize file <f> ...: No space left on device (28)"
+            code = re.search(r"\((\d+)\)\s*$", str(err))
+            if code is None:
+                raise
+            raise OSError(int(code.group(1)), os.strerror(int(code.group(1))), str(out_dir / split)) from None
+        _reserve(out_dir / split)  # a full disk fails here (ENOSPC), not later as SIGBUS in a memory-mapped write
 
     # ---- read/render and write, one video at a time ------------------------------------------------------
     total = sum(len(ps) for ps in plans.values())

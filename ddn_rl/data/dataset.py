@@ -67,7 +67,7 @@ from torchrl.data.replay_buffers.samplers import (
 from torchrl.data.replay_buffers.storages import TensorStorage
 from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter, Writer
 
-from ..utils.io import atomic_write_json
+from ..utils.io import DiskSpaceError, atomic_write_json, is_no_space
 from .annotations import CrossTaskRelease, load_crosstask
 from .cache import (
     META_FILE,
@@ -177,7 +177,16 @@ def ensure_curated(
                 _check_tensordict_meta(tmp, split, meta["layout"][split])
         return meta
 
-    return build_atomically(path, build)
+    try:
+        return build_atomically(path, build)  # on any error the temporary build folder is removed
+    except DiskSpaceError:
+        raise
+    except OSError as err:
+        if not is_no_space(err):
+            raise
+        raise DiskSpaceError(f"{path.parent}: no space left while curating {path.name} ({err.strerror}"
+                             f"{': ' + str(err.filename) if err.filename else ''}); nothing was kept; free some space "
+                             "or set data.cache_root to another disk") from None
 
 
 # ---- the cache layout and its safe, read-only loading --------------------------------------------------

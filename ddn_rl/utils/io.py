@@ -13,11 +13,31 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import tempfile
 from pathlib import Path
 from typing import Any, Callable, Iterator
+
+#: errno values that mean "the disk (or this process's share of it) is full"
+NO_SPACE = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+
+
+class DiskSpaceError(OSError):
+    """Not enough disk space for a write (checked up front, or a write failed with ENOSPC); names the path."""
+
+    def __init__(self, message: str):
+        super().__init__(message)
+        self.errno = errno.ENOSPC
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+def is_no_space(err: BaseException) -> bool:
+    """Whether ``err`` is an ``OSError`` for a full disk (ENOSPC / EDQUOT / EFBIG)."""
+    return isinstance(err, OSError) and err.errno in NO_SPACE
 
 
 @contextlib.contextmanager
