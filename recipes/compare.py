@@ -55,6 +55,7 @@ log = logging.getLogger("compare")
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 PLANNING_METRICS = ("success_rate", "mean_accuracy", "miou")
+UNCERTAINTY_METRICS = ("mode_precision", "mode_recall", "kl", "nll")
 WALKTHROUGH_METRICS = ("hamming_distance", "pairwise_accuracy")
 #: display names of the systems (the paper's row labels)
 SYSTEM_LABELS = {
@@ -137,7 +138,7 @@ def run_one(
     cfg: DictConfig, name: str, horizon: int, seed: int, data: Mapping, run_dir: Path, tables: set[str], snapshot: Mapping | None = None
 ) -> dict:
     """Train ``name`` once and score it for the requested tables; returns the per-run record."""
-    from ddn_rl.evaluation.evaluate import collect_plans, evaluate_planning, evaluate_walkthrough
+    from ddn_rl.evaluation.evaluate import collect_plans, evaluate_planning, evaluate_uncertainty, evaluate_walkthrough
     from ddn_rl.systems import build_system
     from ddn_rl.training import train_system
     from ddn_rl.training.checkpoint import load_checkpoint
@@ -176,6 +177,9 @@ def run_one(
     if plans:
         outcome = collect_plans(system, test, batch_size=int(cfg.eval_batch_size), device=device)  # with the start's frames when kept
         record["planning"] = evaluate_planning(outcome, **eval_kwargs)
+        uncertainty = evaluate_uncertainty(outcome, test.num_actions)  # systems that return their K best plans
+        if uncertainty is not None:
+            record["uncertainty"] = uncertainty
     if "walkthrough" in tables:
         record["walkthrough"] = evaluate_walkthrough(system, test, batch_size=int(cfg.eval_batch_size), device=device, **eval_kwargs)
     record["eval_s"] = time.perf_counter() - t1
@@ -230,6 +234,16 @@ def aggregate(records: list[dict], table: str, metrics: tuple[str, ...], confide
         h: {name: clipped(over_seeds(h, name, per_seed)) for name, per_seed in systems.items()}
         for h, systems in grouped.items()
     }
+
+
+def mean_over_seeds(records: list[dict], table: str, metrics: tuple[str, ...]) -> dict:
+    """``{T: {system: {metric: mean}}}`` over seeds, without intervals (the probabilistic table)."""
+    grouped: dict[int, dict[str, list[dict]]] = {}
+    for r in records:
+        if table in r:
+            grouped.setdefault(r["horizon"], {}).setdefault(r["system"], []).append(r[table]["metrics"])
+    return {h: {name: {m: sum(x[m] for x in runs) / len(runs) for m in metrics} for name, runs in systems.items()}
+            for h, systems in grouped.items()}
 
 
 def cpu_model() -> str:
@@ -356,6 +370,10 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
         table2 = aggregate(records, "walkthrough", WALKTHROUGH_METRICS, confidence, **agg_kwargs)
         md1 = render_table(table1, planning, PLANNING_METRICS) if table1 else ""
         md2 = render_table(table2, walkthrough, WALKTHROUGH_METRICS, fmt={"hamming_distance": plain}) if table2 else ""
+        table3 = mean_over_seeds(records, "uncertainty", UNCERTAINTY_METRICS)
+        md3 = render_table(table3, [n for n in planning if any(n in t for t in table3.values())], UNCERTAINTY_METRICS,
+                           fmt={"kl": plain, "nll": plain}) if table3 else ""
+        k_plans = sorted({r["uncertainty"]["k"] for r in records if "uncertainty" in r})
         elapsed = time.perf_counter() - t_start
         sources = sorted({d["feature_source"] for d in data_info.values()})
         description = describe_comparison(cfg, records, confidence)
@@ -376,14 +394,20 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
                 md1,
                 "## Table 2: walkthrough planning (test split)" if md2 else "",
                 md2,
+                "## Table 3: probabilistic plans (test split)" if md3 else "",
+                (f"The K = {', '.join(map(str, k_plans))} best plans of each window's planner, weighted by the softmax of their "
+                 "scores; reference = the ground truth of the windows with the same first and last action (the releases' "
+                 "grouping); ModePrec, ModeRec in %, KL and NLL in nats over whole plans (docs/metrics.md). "
+                 "Cells: mean over seeds, **no intervals**. Systems that return a single plan are not listed.") if md3 else "",
+                md3,
             )
             if part
         ) + "\n"
         atomic_write_text(run_dir / "tables.md", text)
         results = {
             "evaluation": description,
-            "tables": {"planning": table1, "walkthrough": table2},
-            "markdown": {"planning": md1, "walkthrough": md2},
+            "tables": {"planning": table1, "walkthrough": table2, "uncertainty": table3},
+            "markdown": {"planning": md1, "walkthrough": md2, "uncertainty": md3},
             "runs": records,
             "data": data_info,
             "command": shlex.join(["python", *sys.argv]),
@@ -399,6 +423,8 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
         write_results(run_dir / "results.json", results)
         log_text(logger, "table1_planning", md1)
         log_text(logger, "table2_walkthrough", md2)
+        if md3:
+            log_text(logger, "table3_uncertainty", md3)
         final = {}
         for table, agg in (("planning", table1), ("walkthrough", table2)):
             for h, by_system in agg.items():

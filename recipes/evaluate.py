@@ -132,7 +132,7 @@ def plot_accuracy_by_step(acc, path: Path) -> Path:
 
 
 def run(cfg: DictConfig) -> Path:
-    from ddn_rl.evaluation.evaluate import collect_plans, evaluate_planning, evaluate_walkthrough
+    from ddn_rl.evaluation.evaluate import collect_plans, evaluate_planning, evaluate_uncertainty, evaluate_walkthrough
     from ddn_rl.evaluation.report import metrics_table, plain, write_predictions, write_results
     from ddn_rl.training.checkpoint import dataset_digest, load_checkpoint, load_system
     from ddn_rl.training.logging import close_logger, log_artifact, log_scalars, make_logger
@@ -176,6 +176,7 @@ def run(cfg: DictConfig) -> Path:
     if cfg.walkthrough and getattr(system, "supports_walkthrough", False):
         walk = evaluate_walkthrough(system, data, batch_size=int(cfg.batch_size), seed=int(cfg.seed), confidence=float(cfg.confidence),
                                     n_resamples=int(cfg.bootstrap_resamples), device=device, interval=interval)
+    uncertainty = evaluate_uncertainty(outcome, data.num_actions, weights=cfg.get("plan_weights", "softmax"))
     from ddn_rl.data.curation import describe_protocol
     from ddn_rl.evaluation.report import describe_evaluation, evaluation_note
 
@@ -204,6 +205,11 @@ def run(cfg: DictConfig) -> Path:
             {name: {"hamming_distance": (wm["hamming_distance"], *wi["hamming_distance"]),
                     "pairwise_accuracy": (wm["pairwise_accuracy"], *wi["pairwise_accuracy"])}},
             fmt={"hamming_distance": plain}))
+    if uncertainty is not None:
+        um = uncertainty["metrics"]
+        print(f"\nProbabilistic plans: the K = {uncertainty['k']} best plans per window, weights = {uncertainty['weights_description']}; "
+              f"reference = {uncertainty['groups']}; KL, NLL in nats over whole plans (docs/metrics.md); no intervals:\n"
+              + metrics_table({name: {k: um[k] for k in ("mode_precision", "mode_recall", "kl", "nll")}}, fmt={"kl": plain, "nll": plain}))
     names = data.action_names
     examples = example_rows(outcome, names, int(cfg.examples))
     for window, gt, pred, ok in examples[:5]:
@@ -239,6 +245,7 @@ def run(cfg: DictConfig) -> Path:
         "data_report": data.report,
         "planner": (getattr(system, "config", None) or {}).get("planner"),
         "planning": planning,
+        "uncertainty": uncertainty,
         "walkthrough": walk,
         "plan_seconds": plan_s,
         "predictions": str(predictions),

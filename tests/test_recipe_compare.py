@@ -43,6 +43,7 @@ def test_smoke_comparison_writes_both_tables(smoke_run):
     assert "Visual Ordering" not in table1 and "WLTDO" not in table2
     assert "T=3 SR" in table1 and "T=3 Hamming" in table2
     assert "interval over training seeds and test videos" in text and "- Protocol: split" in text
+    assert "## Table 3: probabilistic plans" in text and "no intervals" in text
     assert "wrote" in proc.stdout
 
 
@@ -72,6 +73,8 @@ def test_smoke_results_json_has_every_run_and_number(smoke_run):
     assert results["evaluation"]["interval"]["method"] == "seeds+videos"
     assert results["evaluation"]["protocol"]["split"].startswith("pdpp")
     assert "per_window" not in runs["ddn"]["planning"] and runs["ddn"]["planning"]["interval"]["method"] == "videos"
+    assert {"mode_precision", "mode_recall", "kl", "nll"} <= set(runs["ddn"]["uncertainty"]["metrics"])
+    assert "ddn" in results["tables"]["uncertainty"]["3"] and "retrieval" not in results["tables"]["uncertainty"]["3"]
     assert results["data"]["3"]["feature_source"] == "standin"
     assert results["model_configs"]["wltdo"]["latent_dim"] == 16  # the smoke overrides, read once at the start
     assert set(results["model_configs"]) == set(PLANNERS) | set(WALKERS)

@@ -61,6 +61,8 @@ def test_evaluate_results_describe_themselves(trained, tmp_path):
     assert set(evaluation["protocol"]) >= {"split", "vocabulary", "time_rounding", "observation", "short_video", "features"}
     assert evaluation["interval"]["method"] == "videos" and 0 < evaluation["interval"]["num_videos"] < results["planning"]["num_windows"]
     assert evaluation["metric_variants"]["miou/batch_size"] == 32
+    assert "Probabilistic plans: the K = " in proc.stdout  # DDN returns its K best plans
+    assert results["uncertainty"]["k"] >= 1 and {"mode_precision", "mode_recall", "kl", "nll"} <= set(results["uncertainty"]["metrics"])
     row = json.loads((out / "predictions.jsonl").read_text().splitlines()[0])
     assert {"task", "video", "segments", "steps", "seconds"} <= set(row)
     assert len(row["seconds"]) == len(row["steps"]) == len(row["gt"]) and row["seconds"][0][0] <= row["seconds"][0][1]

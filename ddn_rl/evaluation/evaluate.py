@@ -52,12 +52,14 @@ class PlanningOutcome:
     gt: np.ndarray  # [N, T]
     pred: np.ndarray  # [N, T]
     video: np.ndarray | None = None  # [N] the window's video (its ``episode``: index in the release); None if absent
+    plans: np.ndarray | None = None  # [N, K, T] the system's K best plans, where it returns them (``plans``)
+    plans_score: np.ndarray | None = None  # [N, K] their scores (higher is better)
 
 
 @torch.no_grad()
 def collect_plans(system, dataset, batch_size: int = 1024, device=None, extra_keys=()) -> PlanningOutcome:
     """Plan every window of ``dataset`` once and return ground truth and plans."""
-    windows, tasks, gts, preds, videos = [], [], [], [], []
+    windows, tasks, gts, preds, videos, top, top_score = [], [], [], [], [], [], []
     was_training = getattr(system, "training", False)
     if hasattr(system, "eval"):
         system.eval()
@@ -66,7 +68,11 @@ def collect_plans(system, dataset, batch_size: int = 1024, device=None, extra_ke
             td = planning_query(batch, extra_keys)
             if device is not None:
                 td = td.to(device)
-            plan = system.plan(td)["plan"].to("cpu")
+            planned = system.plan(td)
+            plan = planned["plan"].to("cpu")
+            if "plans" in planned.keys() and "plans_score" in planned.keys():
+                top.append(planned["plans"].to("cpu").long())
+                top_score.append(planned["plans_score"].to("cpu").double())
             if plan.shape != batch["action"].shape:
                 raise RuntimeError(
                     f"{type(system).__name__}.plan returned plans of shape {tuple(plan.shape)}, expected {tuple(batch['action'].shape)}"
@@ -84,7 +90,64 @@ def collect_plans(system, dataset, batch_size: int = 1024, device=None, extra_ke
         raise ValueError("the dataset has no windows to evaluate")
     cat = lambda xs: torch.cat(xs).numpy()  # noqa: E731
     video = cat(videos) if len(videos) == len(preds) else None
-    return PlanningOutcome(window=cat(windows), task=cat(tasks), gt=cat(gts), pred=cat(preds), video=video)
+    plans = plans_score = None
+    if len(top) == len(preds) and len({t.shape[1] for t in top}) == 1:
+        plans, plans_score = cat(top), cat(top_score)
+    return PlanningOutcome(window=cat(windows), task=cat(tasks), gt=cat(gts), pred=cat(preds), video=video,
+                           plans=plans, plans_score=plans_score)
+
+
+#: How a system's K plan scores become the weights of its plan distribution.
+PLAN_WEIGHTS = {
+    "softmax": "softmax of the K plan scores (the scores as log-weights: for score=likelihood, the "
+               "likelihoods renormalised over the K plans); -inf scores weigh 0",
+    "uniform": "1/K for each of the K plans",
+}
+
+
+def plan_weights(scores: np.ndarray, method: str = "softmax") -> np.ndarray:
+    """``[N, K]`` weights (rows sum to 1) of K scored plans: ``softmax`` of the scores or ``uniform``.
+
+    Examples:
+        >>> plan_weights(np.array([[0.0, np.log(3.0)], [1.0, -np.inf]])).round(3).tolist()
+        [[0.25, 0.75], [1.0, 0.0]]
+    """
+    if method not in PLAN_WEIGHTS:
+        raise ValueError(f"plan_weights: {method!r} is not one of {', '.join(map(repr, PLAN_WEIGHTS))}")
+    s = np.asarray(scores, dtype=np.float64)
+    if method == "uniform":
+        return np.full(s.shape, 1.0 / s.shape[1])
+    finite = np.isfinite(s)
+    top = np.where(finite, s, -np.inf).max(axis=1, keepdims=True)
+    top = np.where(np.isfinite(top), top, 0.0)
+    w = np.where(finite, np.exp(np.where(finite, s, 0.0) - top), 0.0)
+    total = w.sum(axis=1, keepdims=True)
+    return np.where(total > 0, w / np.where(total > 0, total, 1.0), 1.0 / s.shape[1])
+
+
+def evaluate_uncertainty(outcome: PlanningOutcome, num_actions: int, weights: str = "softmax",
+                         prior_weight: float = 1.0) -> dict | None:
+    """ModePrec, ModeRec, KL, NLL (and their variants, :mod:`ddn_rl.metrics.uncertainty`) of the
+    system's K plans per window, weighted by ``weights``; ``None`` when the system returned no K plans.
+
+    Every test window is a query; its reference distribution is the ground truth of the windows with
+    the same first and last action (the releases' grouping). No intervals.
+    """
+    if outcome.plans is None:
+        return None
+    from ddn_rl.metrics.uncertainty import uncertainty_metrics
+
+    w = plan_weights(outcome.plans_score, weights)
+    metrics = uncertainty_metrics(outcome.plans, outcome.gt, num_actions=num_actions, weights=w, prior_weight=prior_weight)
+    return {
+        "metrics": metrics,
+        "k": int(outcome.plans.shape[1]),
+        "weights": weights,
+        "weights_description": PLAN_WEIGHTS[weights],
+        "prior_weight": prior_weight,
+        "groups": "windows with the same first and last ground-truth action (P3IV/PDPP/SCHEMA releases)",
+        "num_windows": int(outcome.gt.shape[0]),
+    }
 
 
 def interval_groups(video, interval: str):
