@@ -58,6 +58,7 @@ def main(argv=None):
     parser.add_argument("--split", default="val", choices=["val", "test"])
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default="benchmarks/results/ddn_ablation.jsonl")
+    parser.add_argument("--save", default=None, help="folder to keep the selected checkpoint in (for re-planning)")
     args = parser.parse_args(argv)
 
     import torch
@@ -85,6 +86,11 @@ def main(argv=None):
                               {"epochs": args.epochs, "lr": args.lr, "val_every": 2, "val_batch_size": 1024},
                               run_dir, seed=args.seed, progress=False)
         system.load_state_dict(load_checkpoint(result.best_checkpoint)["model"])
+        if args.save:
+            import shutil
+
+            os.makedirs(args.save, exist_ok=True)
+            shutil.copy(result.best_checkpoint, Path(args.save, f"{args.name}-{args.system}-{args.features}-T{args.horizon}-s{args.seed}.pt"))
     train_s = time.perf_counter() - t0
     system.eval()
     last = result.history[-1]
