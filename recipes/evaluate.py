@@ -70,10 +70,17 @@ def make_test_data(cfg: DictConfig, checkpoint: Path, payload):
     if run_cfg is not None:
         data_cfg, horizon = run_cfg.data, int(run_cfg.horizon)
         cache_root = cfg.data.get("cache_root") or data_cfg.get("cache_root")
+        trained_seed = (payload.get("extra") or {}).get("seed")
+        if trained_seed is not None and run_cfg.get("seed") is not None and int(run_cfg.seed) != int(trained_seed):
+            raise ValueError(f"checkpoint {checkpoint}: was trained with seed {trained_seed} but its run's "
+                             f"{checkpoint.parent.parent / '.hydra' / 'config.yaml'} says seed {run_cfg.seed} (another run's "
+                             "config); pass data_from_run=false with the data.* options and horizon it was trained on")
+    elif cfg.data_from_run:
+        raise ValueError(f"checkpoint {checkpoint}: no training run config next to it "
+                         f"({checkpoint.parent.parent / '.hydra' / 'config.yaml'}), so the data it was trained on are unknown; "
+                         "pass data_from_run=false with the data.* options and horizon it was trained on")
     else:
         cache_root = cfg.data.get("cache_root")
-        if cfg.data_from_run:
-            log.warning("no saved training config next to %s: using this run's data.* options", checkpoint)
     if payload["system"]["horizon"] != horizon:
         raise ValueError(f"horizon: the checkpoint plans {payload['system']['horizon']} steps but the data are for {horizon}")
     curation = CurationConfig.from_mapping({**OmegaConf.to_container(data_cfg, resolve=True), "cache_root": cache_root})
@@ -134,22 +141,26 @@ def plot_accuracy_by_step(acc, path: Path) -> Path:
 def run(cfg: DictConfig) -> Path:
     from ddn_rl.evaluation.evaluate import collect_plans, evaluate_planning, evaluate_uncertainty, evaluate_walkthrough
     from ddn_rl.evaluation.report import metrics_table, plain, write_predictions, write_results
-    from ddn_rl.training.checkpoint import dataset_digest, load_checkpoint, load_system
+    from ddn_rl.training.checkpoint import check_best, dataset_digest, load_checkpoint, load_system
     from ddn_rl.training.logging import close_logger, log_artifact, log_scalars, make_logger
     from ddn_rl.utils.recipe import make_device
 
     if cfg.split not in ("test", "val"):
         raise ValueError(f"split: {cfg.split!r} is not one of ['test', 'val']")
-    for key in ("batch_size", "bootstrap_resamples"):
-        if int(cfg[key]) < 1:
-            raise ValueError(f"{key}: must be >= 1, got {cfg[key]}")
+    for key, low in (("batch_size", 1), ("bootstrap_resamples", 1), ("examples", 0), ("seed", 0)):
+        if isinstance(cfg[key], bool) or not isinstance(cfg[key], int) or cfg[key] < low:
+            raise ValueError(f"{key}: must be an integer >= {low}, got {cfg[key]!r}")
+    if not isinstance(cfg.confidence, (int, float)) or isinstance(cfg.confidence, bool):
+        raise ValueError(f"confidence: must be a number in (0, 1), got {cfg.confidence!r}")
     if not 0.0 < float(cfg.confidence) < 1.0:
         raise ValueError(f"confidence: must be in (0, 1), got {cfg.confidence}")
     device = make_device(cfg.device)
     run_dir = Path(os.getcwd())
     checkpoint = find_checkpoint(cfg.checkpoint)
-    payload = load_checkpoint(checkpoint)
-    system = load_system(checkpoint, map_location=device)
+    payload = load_checkpoint(checkpoint)  # verified: checksums of weights and state
+    if checkpoint.name == "best.pt":
+        check_best(checkpoint, payload)  # holds the epoch its run recorded as best
+    system = load_system(checkpoint, map_location=device, payload=payload)
     planner_node = cfg.get("planner")  # null values: keep the checkpoint's option
     planner_overrides = {} if planner_node is None else {
         k: v for k, v in OmegaConf.to_container(planner_node, resolve=True).items() if v is not None}
@@ -163,6 +174,10 @@ def run(cfg: DictConfig) -> Path:
                          f"the data have {data.obs_dim} / {data.num_actions}")
     digest = dataset_digest(data)
     if payload.get("data_digest") not in (None, digest):
+        if cfg.data_from_run:
+            raise ValueError(f"checkpoint {checkpoint}: was trained on data {payload.get('data_digest')} but its run's config "
+                             f"curates {digest} (another run's config, or the annotations/features changed); pass "
+                             "data_from_run=false with the data.* options to evaluate it on other data")
         log.warning("checkpoint %s was trained on data with digest %s, evaluating on %s", checkpoint, payload.get("data_digest"), digest)
 
     t0 = time.perf_counter()

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import io
 import json
 import logging
 import math
@@ -162,6 +163,34 @@ class CrossTaskRelease:
         return h.hexdigest()[:16]
 
 
+def _read_text(path: Path, what: str) -> str:
+    """The file as UTF-8 text; unreadable or non-UTF-8 content is an :class:`AnnotationError` naming the line."""
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise AnnotationError(f"{path}: cannot read {what}: {err.strerror or err}") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = data.count(b"\n", 0, err.start) + 1
+        raise AnnotationError(f"{path}:{line}: not UTF-8 text (byte 0x{data[err.start]:02x} at offset {err.start}); "
+                              f"the {what} must be UTF-8") from None
+
+
+def _csv_rows(path: Path, what: str):
+    """``(line number, row)`` of a UTF-8 CSV file; one the csv module rejects (e.g. a field over its limit of
+    131,072 characters) is an :class:`AnnotationError` naming the line."""
+    reader = csv.reader(io.StringIO(_read_text(path, what), newline=""))
+    while True:
+        try:
+            row = next(reader)
+        except StopIteration:
+            return
+        except csv.Error as err:
+            raise AnnotationError(f"{path}:{reader.line_num}: malformed {what}: {err}") from None
+        yield reader.line_num, row
+
+
 def _release_dir(root: Path) -> Path:
     if (root / "crosstask_release" / "tasks_primary.txt").is_file():
         return root / "crosstask_release"
@@ -176,10 +205,7 @@ def _release_dir(root: Path) -> Path:
 def parse_tasks(path: Path) -> dict[str, Task]:
     """Parse ``tasks_primary.txt``/``tasks_related.txt``: blocks of id, name, url, #steps, steps, blank."""
     path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except OSError as err:
-        raise AnnotationError(f"{path}: cannot read task file: {err}") from err
+    lines = _read_text(path, "task file").splitlines()
     tasks: dict[str, Task] = {}
     i = 0
     while i < len(lines):
@@ -211,16 +237,12 @@ def parse_video_list(path: Path) -> list[tuple[str, str, str]]:
     """Parse ``videos.csv``/``videos_val.csv``: rows ``<task id>,<YouTube id>,<URL>``."""
     path = Path(path)
     rows = []
-    try:
-        with path.open(newline="") as fh:
-            for lineno, row in enumerate(csv.reader(fh), start=1):
-                if not row or not "".join(row).strip():
-                    continue
-                if len(row) != 3 or not row[0].strip().isdigit() or not row[1].strip():
-                    raise AnnotationError(f"{path}:{lineno}: expected '<task id>,<YouTube id>,<URL>', got {','.join(row)!r}")
-                rows.append((row[0].strip(), row[1].strip(), row[2].strip()))
-    except OSError as err:
-        raise AnnotationError(f"{path}: cannot read video list: {err}") from err
+    for lineno, row in _csv_rows(path, "video list"):
+        if not row or not "".join(row).strip():
+            continue
+        if len(row) != 3 or not row[0].strip().isdigit() or not row[1].strip():
+            raise AnnotationError(f"{path}:{lineno}: expected '<task id>,<YouTube id>,<URL>', got {','.join(row)[:200]!r}")
+        rows.append((row[0].strip(), row[1].strip(), row[2].strip()))
     return rows
 
 
@@ -246,27 +268,26 @@ def _parse_rows(path: Path, task: Task) -> list[Segment]:
     """The segments of one annotation file in file order (every row checked)."""
     path = Path(path)
     segments = []
-    with path.open(newline="") as fh:
-        for lineno, row in enumerate(csv.reader(fh), start=1):
-            if not row or not "".join(row).strip():
-                continue
-            where = f"{path}:{lineno}"
-            if len(row) != 3:
-                raise AnnotationError(f"{where}: expected 'step,start,end', got {','.join(row)!r}")
-            try:
-                step = int(row[0])
-                start, end = float(row[1]), float(row[2])
-            except ValueError:
-                raise AnnotationError(f"{where}: expected an integer step and two numbers, got {','.join(row)!r}") from None
-            if not (math.isfinite(start) and math.isfinite(end)):
-                raise AnnotationError(f"{where}: times must be finite, got start={start} end={end}")
-            if not 1 <= step <= task.num_steps:
-                raise AnnotationError(f"{where}: step {step} is outside task {task.id}'s steps 1..{task.num_steps}")
-            if start < 0 or end < 0:
-                raise AnnotationError(f"{where}: negative time (start={start}, end={end})")
-            if end < start:
-                raise AnnotationError(f"{where}: end {end} < start {start}")
-            segments.append(Segment(step, start, end))
+    for lineno, row in _csv_rows(path, "annotation file"):
+        if not row or not "".join(row).strip():
+            continue
+        where = f"{path}:{lineno}"
+        if len(row) != 3:
+            raise AnnotationError(f"{where}: expected 'step,start,end', got {','.join(row)[:200]!r}")
+        try:
+            step = int(row[0])
+            start, end = float(row[1]), float(row[2])
+        except ValueError:
+            raise AnnotationError(f"{where}: expected an integer step and two numbers, got {','.join(row)[:200]!r}") from None
+        if not (math.isfinite(start) and math.isfinite(end)):
+            raise AnnotationError(f"{where}: times must be finite, got start={start} end={end}")
+        if not 1 <= step <= task.num_steps:
+            raise AnnotationError(f"{where}: step {step} is outside task {task.id}'s steps 1..{task.num_steps}")
+        if start < 0 or end < 0:
+            raise AnnotationError(f"{where}: negative time (start={start}, end={end})")
+        if end < start:
+            raise AnnotationError(f"{where}: end {end} < start {start}")
+        segments.append(Segment(step, start, end))
     if not segments:
         raise AnnotationError(f"{path}: no segments")
     return segments

@@ -111,8 +111,9 @@ class NpyFeatureSource(FeatureSource):
             raise MissingFeaturesError(f"{path}: no feature file for video {video.vid} (task {video.task})")
         try:
             arr = np.load(path, mmap_mode="r", allow_pickle=False)
-        except (OSError, ValueError) as err:
-            raise FeatureError(f"{path}: not a readable .npy array: {err}") from err
+        except Exception as err:  # noqa: BLE001 - OSError, ValueError, EOFError (empty or cut file), a bad header
+            why = "empty file (0 bytes)" if path.stat().st_size == 0 else " ".join(str(err).split())[:200]
+            raise FeatureError(f"{path}: not a readable .npy array: {why}") from None
         if arr.ndim != 2 or arr.shape[1] != FEATURE_DIM:
             raise FeatureError(f"{path}: shape {tuple(arr.shape)}, expected (seconds, {FEATURE_DIM})")
         if arr.dtype != np.float32:

@@ -107,6 +107,13 @@ class TrainResult:
     best_epoch: int | None = None
 
 
+def _finite(x) -> bool:
+    try:
+        return math.isfinite(float(x))
+    except OverflowError:  # an int beyond float's range
+        return False
+
+
 def resolve_optim(optim: Mapping[str, Any] | None) -> dict[str, Any]:
     """``OPTIM_DEFAULTS`` updated with ``optim``; unknown keys and bad values raise naming ``optim.<key>``.
 
@@ -122,13 +129,18 @@ def resolve_optim(optim: Mapping[str, Any] | None) -> dict[str, Any]:
         from omegaconf import OmegaConf
 
         optim = OmegaConf.to_container(optim, resolve=True)
+    if optim is not None and not isinstance(optim, Mapping):
+        raise ValueError(f"optim: expected a mapping of options, got {optim!r}")
     optim = dict(optim or {})
-    unknown = sorted(set(optim) - set(OPTIM_DEFAULTS))
+    unknown = sorted(map(str, set(optim) - set(OPTIM_DEFAULTS)))
     if unknown:
         raise ValueError(f"optim: unknown key(s) {unknown}; known keys are {sorted(OPTIM_DEFAULTS)}")
     cfg = copy.deepcopy(OPTIM_DEFAULTS)
-    sched = dict(optim.pop("scheduler", None) or {})
-    bad = sorted(set(sched) - set(cfg["scheduler"]))
+    sched = optim.pop("scheduler", None)
+    if sched is not None and not isinstance(sched, Mapping):
+        raise ValueError(f"optim.scheduler: expected a mapping of options, got {sched!r}")
+    sched = dict(sched or {})
+    bad = sorted(map(str, set(sched) - set(cfg["scheduler"])))
     if bad:
         raise ValueError(f"optim.scheduler: unknown key(s) {bad}; known keys are {sorted(cfg['scheduler'])}")
     cfg["scheduler"].update(sched)
@@ -137,14 +149,14 @@ def resolve_optim(optim: Mapping[str, Any] | None) -> dict[str, Any]:
     def positive(key, value, integer=False, allow_none=False, allow_zero=False):
         if value is None and allow_none:
             return
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and (integer and isinstance(value, int) or _finite(value))
         if integer:
-            ok = ok and float(value).is_integer()
+            ok = ok and (isinstance(value, int) or value.is_integer())
         if not ok or value < 0 or (value == 0 and not allow_zero):
-            kind = "integer" if integer else "number"
+            kind = "integer" if integer else "finite number"
             raise ValueError(f"optim.{key}: must be a {'non-negative' if allow_zero else 'positive'} {kind}, got {value!r}")
 
-    if cfg["name"] not in OPTIMIZERS:
+    if not isinstance(cfg["name"], str) or cfg["name"] not in OPTIMIZERS:
         raise ValueError(f"optim.name: {cfg['name']!r} is not one of {list(OPTIMIZERS)}")
     positive("lr", cfg["lr"])
     positive("weight_decay", cfg["weight_decay"], allow_zero=True)
@@ -154,13 +166,17 @@ def resolve_optim(optim: Mapping[str, Any] | None) -> dict[str, Any]:
     positive("early_stopping", cfg["early_stopping"], integer=True, allow_none=True)
     positive("val_every", cfg["val_every"], integer=True)
     positive("val_batch_size", cfg["val_batch_size"], integer=True)
-    if not (isinstance(cfg["betas"], (list, tuple)) and len(cfg["betas"]) == 2 and all(0 <= b < 1 for b in cfg["betas"])):
+    def number(x) -> bool:
+        return isinstance(x, (int, float)) and not isinstance(x, bool) and _finite(x)
+
+    if not (isinstance(cfg["betas"], (list, tuple)) and len(cfg["betas"]) == 2
+            and all(number(b) and 0 <= b < 1 for b in cfg["betas"])):
         raise ValueError(f"optim.betas: must be two numbers in [0, 1), got {cfg['betas']!r}")
     cfg["betas"] = [float(b) for b in cfg["betas"]]
     s = cfg["scheduler"]
-    if s["name"] not in SCHEDULERS:
+    if not isinstance(s["name"], str) or s["name"] not in SCHEDULERS:
         raise ValueError(f"optim.scheduler.name: {s['name']!r} is not one of {list(SCHEDULERS)}")
-    if not (0 < s["factor"] < 1):
+    if not (number(s["factor"]) and 0 < s["factor"] < 1):
         raise ValueError(f"optim.scheduler.factor: must be in (0, 1), got {s['factor']!r}")
     positive("scheduler.patience", s["patience"], integer=True, allow_zero=True)
     positive("scheduler.min_lr", s["min_lr"], allow_zero=True)
@@ -170,6 +186,8 @@ def resolve_optim(optim: Mapping[str, Any] | None) -> dict[str, Any]:
     if not selection or not all(isinstance(k, str) and k.lstrip("-") for k in selection):
         raise ValueError(f"optim.selection: must be a list of metric names, got {cfg['selection']!r}")
     cfg["selection"] = list(selection)
+    if not isinstance(cfg["find_unused_parameters"], bool):
+        raise ValueError(f"optim.find_unused_parameters: expected true or false, got {cfg['find_unused_parameters']!r}")
     for key in ("epochs", "steps_per_epoch", "early_stopping", "val_every", "val_batch_size"):
         if cfg[key] is not None:
             cfg[key] = int(cfg[key])
