@@ -53,7 +53,8 @@ RANDOM_TEST_FRACTION = 0.3
 
 
 class ConfigError(ValueError):
-    """A data option has an unknown name or a bad value; the message names the key."""
+    """A data option (or another config option, e.g. ``optim.*``) has an unknown name or a bad value; the
+    message names the key."""
 
 
 @dataclass(frozen=True)

@@ -54,6 +54,7 @@ from typing import Any, Callable, Mapping
 
 import torch
 
+from ddn_rl.data.curation import ConfigError
 from ddn_rl.data.queries import planning_query
 from ddn_rl.training import distributed as ddist
 from ddn_rl.training.checkpoint import (
@@ -115,7 +116,8 @@ def _finite(x) -> bool:
 
 
 def resolve_optim(optim: Mapping[str, Any] | None) -> dict[str, Any]:
-    """``OPTIM_DEFAULTS`` updated with ``optim``; unknown keys and bad values raise naming ``optim.<key>``.
+    """``OPTIM_DEFAULTS`` updated with ``optim``; unknown keys and bad values raise a
+    :class:`~ddn_rl.data.curation.ConfigError` (a ``ValueError``) naming ``optim.<key>``.
 
     Examples:
         >>> resolve_optim({"lr": 0.01})["scheduler"]["patience"]
@@ -123,26 +125,26 @@ def resolve_optim(optim: Mapping[str, Any] | None) -> dict[str, Any]:
         >>> resolve_optim({"lr_rate": 0.01})
         Traceback (most recent call last):
         ...
-        ValueError: optim: unknown key(s) ['lr_rate']; ...
+        ddn_rl.data.curation.ConfigError: optim: unknown key(s) ['lr_rate']; ...
     """
     if optim is not None and not isinstance(optim, dict) and hasattr(optim, "items"):
         from omegaconf import OmegaConf
 
         optim = OmegaConf.to_container(optim, resolve=True)
     if optim is not None and not isinstance(optim, Mapping):
-        raise ValueError(f"optim: expected a mapping of options, got {optim!r}")
+        raise ConfigError(f"optim: expected a mapping of options, got {optim!r}")
     optim = dict(optim or {})
     unknown = sorted(map(str, set(optim) - set(OPTIM_DEFAULTS)))
     if unknown:
-        raise ValueError(f"optim: unknown key(s) {unknown}; known keys are {sorted(OPTIM_DEFAULTS)}")
+        raise ConfigError(f"optim: unknown key(s) {unknown}; known keys are {sorted(OPTIM_DEFAULTS)}")
     cfg = copy.deepcopy(OPTIM_DEFAULTS)
     sched = optim.pop("scheduler", None)
     if sched is not None and not isinstance(sched, Mapping):
-        raise ValueError(f"optim.scheduler: expected a mapping of options, got {sched!r}")
+        raise ConfigError(f"optim.scheduler: expected a mapping of options, got {sched!r}")
     sched = dict(sched or {})
     bad = sorted(map(str, set(sched) - set(cfg["scheduler"])))
     if bad:
-        raise ValueError(f"optim.scheduler: unknown key(s) {bad}; known keys are {sorted(cfg['scheduler'])}")
+        raise ConfigError(f"optim.scheduler: unknown key(s) {bad}; known keys are {sorted(cfg['scheduler'])}")
     cfg["scheduler"].update(sched)
     cfg.update(optim)
 
@@ -154,10 +156,10 @@ def resolve_optim(optim: Mapping[str, Any] | None) -> dict[str, Any]:
             ok = ok and (isinstance(value, int) or value.is_integer())
         if not ok or value < 0 or (value == 0 and not allow_zero):
             kind = "integer" if integer else "finite number"
-            raise ValueError(f"optim.{key}: must be a {'non-negative' if allow_zero else 'positive'} {kind}, got {value!r}")
+            raise ConfigError(f"optim.{key}: must be a {'non-negative' if allow_zero else 'positive'} {kind}, got {value!r}")
 
     if not isinstance(cfg["name"], str) or cfg["name"] not in OPTIMIZERS:
-        raise ValueError(f"optim.name: {cfg['name']!r} is not one of {list(OPTIMIZERS)}")
+        raise ConfigError(f"optim.name: {cfg['name']!r} is not one of {list(OPTIMIZERS)}")
     positive("lr", cfg["lr"])
     positive("weight_decay", cfg["weight_decay"], allow_zero=True)
     positive("epochs", cfg["epochs"], integer=True, allow_zero=True)
@@ -171,23 +173,23 @@ def resolve_optim(optim: Mapping[str, Any] | None) -> dict[str, Any]:
 
     if not (isinstance(cfg["betas"], (list, tuple)) and len(cfg["betas"]) == 2
             and all(number(b) and 0 <= b < 1 for b in cfg["betas"])):
-        raise ValueError(f"optim.betas: must be two numbers in [0, 1), got {cfg['betas']!r}")
+        raise ConfigError(f"optim.betas: must be two numbers in [0, 1), got {cfg['betas']!r}")
     cfg["betas"] = [float(b) for b in cfg["betas"]]
     s = cfg["scheduler"]
     if not isinstance(s["name"], str) or s["name"] not in SCHEDULERS:
-        raise ValueError(f"optim.scheduler.name: {s['name']!r} is not one of {list(SCHEDULERS)}")
+        raise ConfigError(f"optim.scheduler.name: {s['name']!r} is not one of {list(SCHEDULERS)}")
     if not (number(s["factor"]) and 0 < s["factor"] < 1):
-        raise ValueError(f"optim.scheduler.factor: must be in (0, 1), got {s['factor']!r}")
+        raise ConfigError(f"optim.scheduler.factor: must be in (0, 1), got {s['factor']!r}")
     positive("scheduler.patience", s["patience"], integer=True, allow_zero=True)
     positive("scheduler.min_lr", s["min_lr"], allow_zero=True)
     selection = cfg["selection"]
     if isinstance(selection, str):
         selection = [selection]
-    if not selection or not all(isinstance(k, str) and k.lstrip("-") for k in selection):
-        raise ValueError(f"optim.selection: must be a list of metric names, got {cfg['selection']!r}")
+    if not isinstance(selection, (list, tuple)) or not selection or not all(isinstance(k, str) and k.lstrip("-") for k in selection):
+        raise ConfigError(f"optim.selection: must be a list of metric names, got {cfg['selection']!r}")
     cfg["selection"] = list(selection)
     if not isinstance(cfg["find_unused_parameters"], bool):
-        raise ValueError(f"optim.find_unused_parameters: expected true or false, got {cfg['find_unused_parameters']!r}")
+        raise ConfigError(f"optim.find_unused_parameters: expected true or false, got {cfg['find_unused_parameters']!r}")
     for key in ("epochs", "steps_per_epoch", "early_stopping", "val_every", "val_batch_size"):
         if cfg[key] is not None:
             cfg[key] = int(cfg[key])
@@ -310,7 +312,7 @@ def check_selection(system, val_data, cfg: Mapping[str, Any]) -> None:
     names = validation_metric_names(system, val_data)
     unknown = [key for key in cfg["selection"] if key.lstrip("-") not in names]
     if unknown:
-        raise ValueError(f"optim.selection: {unknown} not validation metric(s); available: {sorted(names)}")
+        raise ConfigError(f"optim.selection: {unknown} not validation metric(s); available: {sorted(names)}")
 
 
 def _score(metrics: Mapping[str, Any], selection: list[str]) -> tuple[float, ...]:
@@ -318,7 +320,7 @@ def _score(metrics: Mapping[str, Any], selection: list[str]) -> tuple[float, ...
     for key in selection:
         name = key.lstrip("-")
         if name not in metrics:
-            raise ValueError(f"optim.selection: {name!r} is not a validation metric; available: {sorted(metrics)}")
+            raise ConfigError(f"optim.selection: {name!r} is not a validation metric; available: {sorted(metrics)}")
         value = float(metrics[name])
         value = -value if key.startswith("-") else value
         out.append(-math.inf if math.isnan(value) else value)  # undefined (e.g. pairwise accuracy of N < 4 clips): worst
