@@ -114,3 +114,13 @@ def test_the_default_run_directory_is_unique_per_start():
         cfg = compose(config_name="train", return_hydra_config=True)
     assert re.search(r"_\d\d-\d\d-\d\d-\d{6}$", cfg.hydra.run.dir), cfg.hydra.run.dir  # microseconds in the stamp
     assert cfg.hydra.callbacks.run_dir._target_ == "ddn_rl.training.rundir.RunDirCallback"
+
+
+def test_temporary_files_a_killed_run_left_are_removed_when_the_lock_is_taken(tmp_path):
+    (tmp_path / "checkpoints").mkdir()
+    left = [tmp_path / "checkpoints" / ".last.pt.k3j2.tmp", tmp_path / ".results.json.a1b2.tmp"]
+    for path in left:
+        path.write_bytes(b"half")
+    (tmp_path / LOCK_FILE).write_text(json.dumps({"pid": 2**22 + 12345, "host": __import__("socket").gethostname()}))
+    claim_run_dir(tmp_path, CONFIG).release()  # a dead pid's lock: taken over, its temporary files removed
+    assert not any(path.exists() for path in left)

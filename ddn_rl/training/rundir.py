@@ -11,6 +11,8 @@ seed 0 while the checkpoints were seed 1's). :func:`claim_run_dir` prevents both
   training outputs (``checkpoints/*.pt``, ``results.json``) is refused to every run except one that
   resumes from a checkpoint inside it with the same settings (``epochs``, ``resume``, ``device``,
   ``threads``, ``progress``, ``logger`` and ``data.cache_root`` may change).
+- The temporary files of atomic writes a killed run left (``checkpoints/.last.pt.*.tmp`` ...) are
+  removed once the lock is held.
 
 ``recipes/train.py`` claims its directory twice: from a hydra callback (:class:`RunDirCallback`, before
 hydra writes ``.hydra/``), and again in ``run()`` (the same process: a no-op then; it protects in-process
@@ -219,6 +221,11 @@ def claim_run_dir(run_dir: str | os.PathLike, config: Mapping[str, Any] | None =
     try:
         identity = run_identity(config) if config is not None else None
         check_owner(run_dir, identity, resume)
+        if lock.owned:  # temporary files of atomic writes a killed run left (its process is gone: we hold the lock)
+            for tmp in [*run_dir.glob(".*.tmp"), *run_dir.glob("checkpoints/.*.tmp")]:
+                log.info("removing %s, left by a killed run", tmp)
+                with contextlib.suppress(OSError):
+                    tmp.unlink()
         owner = _read_json(run_dir / OWNER_FILE)
         if identity is not None and (owner is None or owner.get("identity") != identity):
             atomic_write_json(run_dir / OWNER_FILE, {"identity": identity, "created": time.time(),
