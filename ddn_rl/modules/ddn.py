@@ -183,13 +183,28 @@ class DualDynamicsNetwork(nn.Module):
 
         return TensorDictModule(self.state_encoder, in_keys=[in_key], out_keys=[out_key])
 
+    def action_embedding_module(self, in_key="action", out_key="action_embedding"):
+        """g as a TensorDictModule ``in_key -> out_key``: an id ``[...]`` (the start token included) or a
+        one-hot / probability vector ``[..., A]`` (its expected embedding) -> ``ā`` ``[..., L]``."""
+        from tensordict.nn import TensorDictModule
+
+        from ddn_rl.modules.tensordict_modules import ActionEmbeddingView
+
+        return TensorDictModule(ActionEmbeddingView(self.action_embedding), in_keys=[in_key], out_keys=[out_key])
+
+    def action_decoder_module(self, in_key="action_embedding", out_key="action_logits"):
+        """h as a TensorDictModule ``in_key -> out_key``: a latent action ``[..., L]`` -> logits ``[..., A]``."""
+        from tensordict.nn import TensorDictModule
+
+        return TensorDictModule(self.action_decoder, in_keys=[in_key], out_keys=[out_key])
+
     def world_model_module(self, **keys):
         """T (with g) as a TensorDictModule: ``state, action -> ("next", "state")``."""
-        from ddn_rl.modules.tensordict_modules import WorldModel
+        from ddn_rl.modules.tensordict_modules import LatentWorldModel
 
         if self.forward_dynamics is None:
             raise RuntimeError("this model has no forward dynamics (model.use_forward_dynamics=false)")
-        return WorldModel(self.action_embedding, self.forward_dynamics, **keys)
+        return LatentWorldModel(self.action_embedding, self.forward_dynamics, **keys)
 
     def action_prior_module(self, **keys):
         """P (with g) as a recurrent TensorDictModule, see :class:`~ddn_rl.modules.ActionPrior`."""

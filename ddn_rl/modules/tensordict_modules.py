@@ -1,8 +1,11 @@
 """T and P as TensorDict modules, so each can stand alone in a TorchRL pipeline.
 
-:class:`WorldModel` is T (with its action embedding g): ``state, action -> ("next", "state")``. The
-action may be an integer id ``[...]``, or a one-hot / probability vector ``[..., A]`` (its expected
-embedding is used, which is what a softmax-relaxed planner needs).
+:class:`LatentWorldModel` is T (with its action embedding g): ``state, action -> ("next", "state")``.
+The action may be an integer id ``[...]``, or a one-hot / probability vector ``[..., A]`` (its
+expected embedding is used, which is what a softmax-relaxed planner needs). It was called
+``WorldModel`` until it clashed with :class:`torchrl.modules.WorldModel` (a different thing: a
+``SafeSequential`` of a transition and a reward module); the old name still works, with a
+``DeprecationWarning``.
 
 :class:`ActionPrior` is P (with g) as a recurrent policy: ``state, prev_action, goal_state,
 recurrent_state, is_init -> action_logits, ("next", "recurrent_state")`` and, if ``action_key`` is
@@ -44,7 +47,18 @@ def embed_actions(embedding: ActionEmbedding, action: torch.Tensor) -> torch.Ten
     return embedding(action)
 
 
-class WorldModel(TensorDictModuleBase):
+class ActionEmbeddingView(torch.nn.Module):
+    """g over ids or one-hot / probability vectors (:func:`embed_actions`), for ``action_embedding_module``."""
+
+    def __init__(self, action_embedding: ActionEmbedding):
+        super().__init__()
+        self.action_embedding = action_embedding
+
+    def forward(self, action: torch.Tensor) -> torch.Tensor:
+        return embed_actions(self.action_embedding, action)
+
+
+class LatentWorldModel(TensorDictModuleBase):
     """T with g: writes the predicted next state (and its log-variance when T learns one)."""
 
     def __init__(
@@ -139,3 +153,20 @@ class ActionPrior(TensorDictModuleBase):
         return TensorDictPrimer(
             Composite({key: Unbounded(shape=shape)}), default_value=zeros, single_default_value=True, expand_specs=True
         )
+
+
+def deprecated_world_model(stacklevel: int = 2) -> type:
+    """:class:`LatentWorldModel`, warning that ``WorldModel`` is its deprecated name."""
+    import warnings
+
+    warnings.warn(
+        "ddn_rl.modules.WorldModel is deprecated (it clashed with torchrl.modules.WorldModel); "
+        "use ddn_rl.modules.LatentWorldModel", DeprecationWarning, stacklevel=stacklevel + 1,
+    )
+    return LatentWorldModel
+
+
+def __getattr__(name: str):
+    if name == "WorldModel":  # the old name, which clashed with torchrl.modules.WorldModel
+        return deprecated_world_model()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
