@@ -10,7 +10,10 @@ the keys of ``docs/architecture.md``:
 last step, repeated over T), ``action``, ``prev_action`` (start token ``A`` at k = 0), ``task``,
 ``episode``, ``window``, ``step_count``, ``is_init`` ``[B, T, 1]``, ``("next", "done"|"terminated"|
 "truncated")`` ``[B, T, 1]`` (True at k = T-1), plus ``observation_frames`` / ``("next",
-"observation_frames")`` with ``keep_frames``.
+"observation_frames")`` with ``keep_frames``. For TorchRL's offline-RL losses a batch also carries
+``("next", "reward")`` ``[B, T, 1]`` (-1 per step, 0 on the step that reaches the goal: the last) and
+``("next", "goal_observation"|"prev_action"|"step_count")``, computed when a batch is cut, not cached
+(:func:`~ddn_rl.data.queries.offline_rl_entries`).
 
 Samplers: the default :class:`~ddn_rl.data.samplers.WindowSampler` (``SamplerWithoutReplacement`` over
 window starts: uniform over windows, each once per epoch); ``SliceSampler(slice_len=T,
@@ -93,6 +96,7 @@ from .curation import (
     validate_horizon,
 )
 from .features import FEATURE_DIM, FeatureSource, make_feature_source
+from .queries import OFFLINE_RL_KEYS, offline_rl_entries
 from .samplers import WindowSampler
 
 logger = logging.getLogger(__name__)
@@ -108,6 +112,7 @@ _TD_META = "meta.json"  # tensordict's own description of a memmapped folder (pl
 WINDOW_KEYS = (
     "observation", ("next", "observation"), "goal_observation", "action", "prev_action", "task", "episode",
     "window", "step_count", "is_init", ("next", "done"), ("next", "terminated"), ("next", "truncated"),
+    *OFFLINE_RL_KEYS,
 )
 
 
@@ -536,20 +541,23 @@ class CrossTaskPlanning(BaseDatasetExperienceReplay):
         first = torch.zeros(B, T, 1, dtype=torch.bool)
         first[:, 0] = True
         next_obs = flat["next", "observation"]
+        goal = next_obs[:, -1:].expand_as(next_obs).clone()
+        steps = torch.arange(T).expand(B, T).clone()
         out = {
             "observation": flat["observation"],
             ("next", "observation"): next_obs,
-            "goal_observation": next_obs[:, -1:].expand_as(next_obs).clone(),
+            "goal_observation": goal,
             "action": action,
             "prev_action": prev,
             "task": flat["task"],
             "episode": flat["episode"],
             "window": windows.unsqueeze(1).expand(B, T).clone(),
-            "step_count": torch.arange(T).expand(B, T).clone(),
+            "step_count": steps,
             "is_init": first,
             ("next", "done"): last,
             ("next", "terminated"): last.clone(),
             ("next", "truncated"): last.clone(),
+            **offline_rl_entries(goal, action, steps, last),
         }
         if "observation_frames" in flat.keys():
             out["observation_frames"] = flat["observation_frames"]

@@ -24,6 +24,8 @@ from typing import Iterator
 import torch
 from tensordict import TensorDict
 
+from ddn_rl.data.queries import offline_rl_entries
+
 
 class SyntheticWindows:
     """``num_windows`` generated windows of ``horizon`` steps; ``sample()`` draws ``batch_size`` of them."""
@@ -75,22 +77,25 @@ class SyntheticWindows:
         states = torch.cumsum(torch.cat([(s0 + prefix)[:, None], effects[actions]], 1), 1)  # [N, T+1, S]
         obs = torch.tanh(states @ readout) + noise * torch.randn(num_windows, horizon + 1, obs_dim, generator=gen)
         prev = torch.cat([torch.full((num_windows, 1), num_actions), actions[:, :-1]], 1)
-        last = (steps == horizon - 1).expand(num_windows, horizon)[..., None]
+        last = (steps == horizon - 1).expand(num_windows, horizon)[..., None].contiguous()
+        goal = obs[:, -1:].expand(num_windows, horizon, obs_dim).contiguous()
+        step_count = steps.expand(num_windows, horizon).contiguous()
         self._data = TensorDict(
             {
                 "observation": obs[:, :-1].contiguous(),
-                "goal_observation": obs[:, -1:].expand(num_windows, horizon, obs_dim).contiguous(),
+                "goal_observation": goal,
                 "action": actions,
                 "prev_action": prev,
                 "task": task[:, None].expand(num_windows, horizon).contiguous(),
                 "episode": torch.arange(num_windows)[:, None].expand(num_windows, horizon).contiguous(),
                 "window": torch.arange(num_windows)[:, None].expand(num_windows, horizon).contiguous(),
-                "step_count": steps.expand(num_windows, horizon).contiguous(),
+                "step_count": step_count,
                 "is_init": (steps == 0).expand(num_windows, horizon)[..., None].contiguous(),
                 ("next", "observation"): obs[:, 1:].contiguous(),
-                ("next", "done"): last.contiguous(),
-                ("next", "terminated"): last.contiguous(),
-                ("next", "truncated"): last.contiguous(),
+                ("next", "done"): last,
+                ("next", "terminated"): last.clone(),
+                ("next", "truncated"): last.clone(),
+                **offline_rl_entries(goal, actions, step_count, last),
             },
             batch_size=[num_windows, horizon],
         )
