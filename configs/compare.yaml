@@ -11,9 +11,9 @@ defaults:
 horizons: [3, 4]
 seeds: [0, 1, 2]
 # Table 1 rows, in the paper's order
-planning_systems: [random, retrieval, wltdo, uaaa, upn, ddn_no_p, ddn_no_t, ddn]
+planning_systems: [random, retrieval, wltdo, uaaa, upn, ddn_no_p, ddn_no_t, ddn_paper, ddn]
 # Table 2 rows (systems in both lists are trained once per horizon and seed)
-walkthrough_systems: [random, retrieval, visual_ordering, causal_infogan, ddn_no_t, ddn_no_p, ddn]
+walkthrough_systems: [random, retrieval, visual_ordering, causal_infogan, ddn_no_t, ddn_no_p, ddn_paper, ddn]
 
 # {system: {key: value}} merged into configs/model/<system>.yaml
 model_overrides: {}
@@ -41,6 +41,7 @@ num_threads: 1           # torch intra-op threads; null = torch's default (2 her
                          # on a quiet machine. 1 is what docs/results.md was measured with.
 progress: false          # a tqdm bar per training run
 keep_checkpoints: false  # the tables are the product; retrieval checkpoints hold the whole index
+reuse_runs: []           # earlier compare run dirs (kept checkpoints): a (T, seed, system) found there is evaluated, not retrained
 
 logger:
   group: compare         # offline W&B: `wandb sync <run_dir>/wandb/offline-run-*` uploads it later

@@ -155,22 +155,26 @@ def run_one(
     out_dir = run_dir / "runs" / f"T{horizon}" / f"seed{seed}" / name
     optim = optim_config(cfg, name)
     t0 = time.perf_counter()
-    # model selection on validation planning, or on validation ordering for walkthrough-only systems
-    result = train_system(system, train, val, optim, out_dir, logger=None, seed=int(seed), progress=bool(cfg.progress))
+    reused = reusable_checkpoint(cfg, horizon, seed, name)
+    if reused is not None:  # trained by an earlier comparison with the same model config: evaluate it again
+        payload = load_checkpoint(reused, map_location=device)
+        if payload["system"]["config"] != system.config:
+            raise ValueError(f"reuse_runs: {reused} was trained with another model config for {name!r}")
+        system.load_state_dict(payload["model"])
+        extra = payload.get("extra") or {}
+        best = extra.get("best") or {}
+        trained = {"best_epoch": best.get("epoch"), "epochs_run": len(extra.get("history", [])),
+                   "val_metrics": best.get("metrics", extra.get("last_val", {})), "reused_checkpoint": str(reused)}
+    else:
+        # model selection on validation planning, or on validation ordering for walkthrough-only systems
+        result = train_system(system, train, val, optim, out_dir, logger=None, seed=int(seed), progress=bool(cfg.progress))
+        if system.trainable and result.best_checkpoint is not None and result.best_checkpoint.is_file():
+            system.load_state_dict(load_checkpoint(result.best_checkpoint, map_location=device)["model"])
+        trained = {"best_epoch": result.best_epoch, "epochs_run": len(result.history), "val_metrics": result.val_metrics}
     train_s = time.perf_counter() - t0
-    if system.trainable and result.best_checkpoint is not None and result.best_checkpoint.is_file():
-        system.load_state_dict(load_checkpoint(result.best_checkpoint, map_location=device)["model"])
     if hasattr(system, "reset"):
         system.reset()  # seeded systems start their stream again for the test split
-    record: dict[str, Any] = {
-        "system": name,
-        "horizon": horizon,
-        "seed": seed,
-        "train_s": train_s,
-        "best_epoch": result.best_epoch,
-        "epochs_run": len(result.history),
-        "val_metrics": result.val_metrics,
-    }
+    record: dict[str, Any] = {"system": name, "horizon": horizon, "seed": seed, "train_s": train_s, **trained}
     t1 = time.perf_counter()
     eval_kwargs = dict(confidence=float(cfg.confidence), n_resamples=int(cfg.n_resamples), seed=int(cfg.eval_seed),
                        keep_per_window=True)  # per-window values for the interval over seeds and videos (popped later)
@@ -186,6 +190,15 @@ def run_one(
     if not cfg.keep_checkpoints:
         shutil.rmtree(out_dir / "checkpoints", ignore_errors=True)
     return record
+
+
+def reusable_checkpoint(cfg: DictConfig, horizon: int, seed: int, name: str) -> Path | None:
+    """The best checkpoint of ``(horizon, seed, name)`` in one of ``cfg.reuse_runs`` (earlier run dirs), if any."""
+    for root in cfg.get("reuse_runs", None) or []:
+        path = Path(hydra.utils.to_absolute_path(str(root))) / "runs" / f"T{horizon}" / f"seed{seed}" / name / "checkpoints" / "best.pt"
+        if path.is_file():
+            return path
+    return None
 
 
 def split_per_window(record: dict, store: dict) -> None:

@@ -12,8 +12,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "compare.py"
-PLANNERS = ["random", "retrieval", "wltdo", "uaaa", "upn", "ddn_no_p", "ddn_no_t", "ddn"]
-WALKERS = ["random", "retrieval", "visual_ordering", "causal_infogan", "ddn_no_t", "ddn_no_p", "ddn"]
+PLANNERS = ["random", "retrieval", "wltdo", "uaaa", "upn", "ddn_no_p", "ddn_no_t", "ddn_paper", "ddn"]
+WALKERS = ["random", "retrieval", "visual_ordering", "causal_infogan", "ddn_no_t", "ddn_no_p", "ddn_paper", "ddn"]
 
 
 @pytest.fixture(scope="module")
@@ -36,9 +36,9 @@ def test_smoke_comparison_writes_both_tables(smoke_run):
     assert "standin" in text and "NOT the real CrossTask features" in text
     table1 = text.split("## Table 1")[1].split("## Table 2")[0]
     table2 = text.split("## Table 2")[1]
-    for label in ("Random", "Retrieval-Based", "WLTDO", "UAAA", "UPN", "DDN w/o P", "DDN w/o T", "| DDN |"):
+    for label in ("Random", "Retrieval-Based", "WLTDO", "UAAA", "UPN", "DDN w/o P", "DDN w/o T", "| DDN |", "DDN (paper's score)"):
         assert label in table1, label
-    for label in ("Random", "Retrieval-Based", "Visual Ordering", "Causal InfoGAN", "DDN w/o T", "DDN w/o P", "| DDN |"):
+    for label in ("Random", "Retrieval-Based", "Visual Ordering", "Causal InfoGAN", "DDN w/o T", "DDN w/o P", "| DDN |", "DDN (paper's score)"):
         assert label in table2, label
     assert "Visual Ordering" not in table1 and "WLTDO" not in table2
     assert "T=3 SR" in table1 and "T=3 Hamming" in table2
@@ -114,3 +114,21 @@ def test_a_system_in_the_wrong_table_is_refused(recipe, cache_root, tmp_path):
         recipe.run_comparison(cfg, tmp_path / "bad2")
     with pytest.raises(FileNotFoundError, match="no_such_system"):
         recipe.model_config(cfg, "no_such_system", 0)
+
+
+def test_reuse_runs_evaluates_kept_checkpoints_instead_of_retraining(tmp_path, cache_root):
+    """reuse_runs=[dir]: the (T, seed, system) checkpoints kept by an earlier run are planned again, not retrained."""
+    first, second = tmp_path / "first", tmp_path / "second"
+    base = [sys.executable, str(RECIPE), "compare=smoke", f"data.cache_root={cache_root}", "logger=none",
+            "planning_systems=[retrieval,ddn]", "walkthrough_systems=[]"]
+    proc = subprocess.run(base + ["keep_checkpoints=true", f"hydra.run.dir={first}"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert (first / "runs" / "T3" / "seed0" / "ddn" / "checkpoints" / "best.pt").is_file()
+    proc = subprocess.run(base + [f"reuse_runs=[{first}]", f"hydra.run.dir={second}"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    runs = {r["system"]: r for r in json.loads((first / "results.json").read_text())["runs"]}
+    again = {r["system"]: r for r in json.loads((second / "results.json").read_text())["runs"]}
+    for name in ("retrieval", "ddn"):
+        assert again[name]["reused_checkpoint"].endswith(f"seed0/{name}/checkpoints/best.pt")
+        assert again[name]["planning"]["metrics"] == runs[name]["planning"]["metrics"]
+    assert not (second / "runs" / "T3" / "seed0" / "ddn" / "checkpoints").exists()  # nothing trained

@@ -20,3 +20,4 @@ model_overrides:
   ddn: {latent_dim: 16, hidden_dim: 16, prior_hidden: 16}
   ddn_no_t: {latent_dim: 16, hidden_dim: 16, prior_hidden: 16}
   ddn_no_p: {latent_dim: 16, hidden_dim: 16, prior_hidden: 16}
+  ddn_paper: {latent_dim: 16, hidden_dim: 16, prior_hidden: 16}
