@@ -54,6 +54,6 @@ data_overrides:
 
 hydra:
   run:
-    dir: outputs/compare/${now:%Y-%m-%d_%H-%M-%S}
+    dir: outputs/compare/${now:%Y-%m-%d_%H-%M-%S-%f}
   job:
     chdir: false

@@ -10,6 +10,6 @@ count_only: false       # print the window counts per split from the annotations
 
 hydra:
   run:
-    dir: outputs/curate/T${horizon}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: outputs/curate/T${horizon}/${now:%Y-%m-%d_%H-%M-%S-%f}
   job:
     chdir: true         # relative paths in data.* are resolved against the launch directory

@@ -32,6 +32,6 @@ planner:                # override the checkpoint's model.planner for this evalu
 
 hydra:
   run:
-    dir: outputs/evaluate/${now:%Y-%m-%d_%H-%M-%S}
+    dir: outputs/evaluate/${now:%Y-%m-%d_%H-%M-%S-%f}
   job:
     chdir: true

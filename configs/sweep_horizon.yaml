@@ -22,6 +22,6 @@ progress: true
 
 hydra:
   run:
-    dir: outputs/sweep_horizon/${now:%Y-%m-%d_%H-%M-%S}
+    dir: outputs/sweep_horizon/${now:%Y-%m-%d_%H-%M-%S-%f}
   job:
     chdir: true

@@ -25,7 +25,7 @@ hydra:
     run_dir:            # claims the run directory before hydra writes .hydra/ into it
       _target_: ddn_rl.training.rundir.RunDirCallback
   sweep:
-    dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
+    dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S-%f}
     subdir: ${hydra.job.num}
   job:
     chdir: true

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import pickle
 import zipfile
@@ -39,6 +40,8 @@ from typing import Any, Mapping
 import torch
 
 from ddn_rl.utils.io import atomic_save
+
+log = logging.getLogger(__name__)
 
 #: bump when the layout changes; older readers refuse newer files (2: ``checksums`` of weights and state)
 FORMAT_VERSION = 2
@@ -203,6 +206,8 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         raise CheckpointError(f"checkpoint {path}: incomplete, missing {missing}")
     _check_layout(path, payload)
     recorded = payload.get("checksums")
+    if version < 2 and recorded is None:
+        log.warning("checkpoint %s: format %d has no checksums; its weights are not verified", path, version)
     if version >= 2 or recorded is not None:
         if not (isinstance(recorded, dict) and isinstance(recorded.get("weights"), str) and isinstance(recorded.get("state"), str)):
             raise CheckpointError(f"checkpoint {path}: format {version} but no checksums of its weights and state")
