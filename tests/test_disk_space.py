@@ -80,3 +80,25 @@ def test_the_curate_recipe_reports_a_failed_write_in_one_line(tmp_path):
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and "no space left while curating" in lines[0] and str(cache) in lines[0], proc.stderr[-3000:]
     assert leftovers(cache) == []
+
+
+def test_a_checkpoint_that_does_not_fit_keeps_the_previous_file(tmp_path, monkeypatch):
+    import torch
+
+    from ddn_rl.systems import build_system
+    from ddn_rl.training.checkpoint import load_checkpoint, save_checkpoint
+
+    system = build_system("ddn", 6, 4, 2, config={"latent_dim": 8, "hidden_dim": 8, "prior_hidden": 8})
+    path = save_checkpoint(tmp_path / "last.pt", system, epoch=3)
+
+    def full(*args, **kwargs):  # what torch's writer raises on a full disk
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 704 vs 598")
+
+    monkeypatch.setattr(torch, "save", full)
+    usage = collections.namedtuple("usage", "total used free")
+    monkeypatch.setattr("shutil.disk_usage", lambda p: usage(1 << 30, 1 << 30, 0))
+    with pytest.raises(DiskSpaceError, match=r"last.pt: no space left to write it .*the previous file is kept") as err:
+        save_checkpoint(path, system, epoch=4)
+    assert "\n" not in str(err.value)
+    monkeypatch.undo()
+    assert load_checkpoint(path)["epoch"] == 3 and [p.name for p in tmp_path.iterdir()] == ["last.pt"]

@@ -33,13 +33,14 @@ import json
 import logging
 import os
 import pickle
+import shutil
 import zipfile
 from pathlib import Path
 from typing import Any, Mapping
 
 import torch
 
-from ddn_rl.utils.io import atomic_save
+from ddn_rl.utils.io import DiskSpaceError, atomic_save
 
 log = logging.getLogger(__name__)
 
@@ -153,7 +154,30 @@ def save_checkpoint(
         "extra": dict(extra or {}),
     }
     payload["checksums"] = payload_checksums(payload)
-    return atomic_save(path, lambda tmp: torch.save(payload, tmp))
+
+    def write(tmp: Path) -> None:
+        try:
+            torch.save(payload, tmp)
+        except (RuntimeError, OSError) as err:  # torch's writer hides ENOSPC ("unexpected pos ...")
+            need = sum(t.numel() * t.element_size() for t in _tensors(payload)) + (1 << 20)
+            free = shutil.disk_usage(tmp.parent).free + (tmp.stat().st_size if tmp.exists() else 0)  # tmp: removed next
+            if free < need:
+                raise DiskSpaceError(f"checkpoint {path}: no space left to write it (about {need / 2**20:.1f} MiB, "
+                                     f"{free / 2**20:.1f} MiB free); the previous file is kept") from None
+            raise OSError(f"checkpoint {path}: cannot be written: {_one_line(err)}") from None
+
+    return atomic_save(path, write)
+
+
+def _tensors(obj):
+    if isinstance(obj, torch.Tensor):
+        yield obj
+    elif isinstance(obj, dict):
+        for value in obj.values():
+            yield from _tensors(value)
+    elif isinstance(obj, (list, tuple)):
+        for value in obj:
+            yield from _tensors(value)
 
 
 def _check_layout(path: Path, payload: Mapping[str, Any]) -> None:
