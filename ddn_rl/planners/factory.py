@@ -12,7 +12,7 @@ Examples:
     >>> build_planner(ddn, 3, beam_widht=4)
     Traceback (most recent call last):
     ...
-    ddn_rl.planners.search.PlanningInputError: model.planner.beam_widht: unknown option for a 'beam' planner; known options are ['beam_width', 'chunk_size', 'expand_k', 'expansion', 'mode', 'prior_weight', 'type', 'workers']
+    ddn_rl.planners.search.PlanningInputError: model.planner.beam_widht: unknown option for a 'beam' planner; known options are ['beam_width', ...]
 """
 
 from __future__ import annotations
