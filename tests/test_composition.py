@@ -86,6 +86,7 @@ print(type(ds).__name__, ds.split, ds.sample().batch_size)
 """
 
 
+@pytest.mark.slow  # two subprocesses, each importing torchrl
 @pytest.mark.parametrize("torchrl_first", [False, True])
 def test_import_ddn_rl_registers_crosstask_lazily(toy_data, torchrl_first):
     config, cache = toy_data
@@ -149,3 +150,180 @@ def test_torchrl_offline_rl_loss_reads_a_dataset_batch(toy_data, loss_name):
     assert values and all(torch.isfinite(v).all() for v in values)
     sum(values).backward()
     assert all(p.grad is not None for p in qnet.parameters())
+
+
+# ---- the latent env: reset sources, TorchRL's transforms and collectors, batched ----------------------
+def _synthetic(num_windows=20, obs_dim=OBS, num_actions=A):
+    from ddn_rl.training.synthetic import SyntheticWindows
+
+    return SyntheticWindows(num_windows=num_windows, horizon=3, obs_dim=obs_dim, num_actions=num_actions, seed=0)
+
+
+def _encoded_starts_and_goals(ddn, data):
+    batch = data.get_windows(torch.arange(data.num_windows))
+    with torch.no_grad():
+        return ddn.encode(batch["observation"][:, 0]), ddn.encode(batch["goal_observation"][:, 0])
+
+
+def _rows_of(x, table):
+    """For each row of x, the index of the equal row of table (-1: none)."""
+    close = (x[:, None] - table[None]).abs().amax(-1) < 1e-5
+    return torch.where(close.any(-1), close.float().argmax(-1), -1)
+
+
+def test_reset_without_queries_or_source_raises_not_invents():
+    from torchrl.envs import RewardSum, TransformedEnv
+
+    from ddn_rl.envs import LatentEnvInputError, LatentPlanningEnv
+
+    env = LatentPlanningEnv(make_ddn(), horizon=3)
+    with pytest.raises(LatentEnvInputError, match="no reset_source"):
+        env.reset()
+    td = TensorDict({"observation": torch.randn(4, OBS), "goal_observation": torch.randn(4, OBS)}, [4])
+    # through a TransformedEnv the observations never reach the env: it says so rather than draw N(0, I)
+    with pytest.raises(LatentEnvInputError, match="TransformedEnv"):
+        TransformedEnv(env, RewardSum()).reset(td.clone())
+    # the env itself encodes them; latents pass through transforms
+    direct = env.reset(td.clone())
+    with torch.no_grad():
+        assert torch.allclose(direct["state"], env.ddn.encode(td["observation"]))
+    through = TransformedEnv(LatentPlanningEnv(make_ddn(), 3, batch_size=[4]), RewardSum()).reset(env.encode_queries(td))
+    assert torch.allclose(through["state"], direct["state"]) and (through["episode_reward"] == 0).all()
+
+
+@pytest.mark.parametrize("kind", ["synthetic", "crosstask", "tensordict"])
+def test_reset_source_draws_real_queries(toy_data, kind):
+    from ddn_rl.data.dataset import CrossTaskPlanning
+    from ddn_rl.envs import LatentPlanningEnv
+
+    if kind == "crosstask":
+        config, cache = toy_data
+        data = CrossTaskPlanning("train", horizon=3, config=config, root=cache, batch_size=4)
+        torch.manual_seed(0)
+        ddn = DualDynamicsNetwork(data.obs_dim, data.num_actions, DDNConfig(latent_dim=L, hidden_dim=8, prior_hidden=8)).eval()
+    else:
+        data, ddn = _synthetic(), make_ddn()
+    starts, goals = _encoded_starts_and_goals(ddn, data)
+    queries = torch.cat([starts, goals], -1)
+    source = data
+    if kind == "tensordict":
+        batch = data.get_windows(torch.arange(data.num_windows))
+        source = TensorDict({"observation": batch["observation"][:, 0], "goal_observation": batch["goal_observation"][:, 0]},
+                            [data.num_windows])
+    env = LatentPlanningEnv(ddn, horizon=3, reset_source=source, seed=3)
+    out = env.reset(TensorDict({}, [64]))
+    rows = _rows_of(torch.cat([out["state"], out["goal_state"]], -1), queries)
+    assert (rows >= 0).all()  # every (start, goal) is f of a window's start and goal
+    assert rows.unique().numel() > 1
+    again = LatentPlanningEnv(ddn, horizon=3, reset_source=source, seed=3).reset(TensorDict({}, [64]))
+    assert torch.equal(again["state"], out["state"])  # seeded
+    assert env.reset()["state"].shape == (L,)  # a bare reset of the batch-size-() env: one query
+
+
+def test_batched_env_with_reward_sum_step_counter_and_a_collector():
+    from torchrl.collectors import Collector
+    from torchrl.envs import Compose, InitTracker, RewardSum, StepCounter, TransformedEnv
+    from torchrl.envs.utils import check_env_specs
+
+    from ddn_rl.envs import LatentPlanningEnv
+
+    data, ddn = _synthetic(), make_ddn()
+    starts, _ = _encoded_starts_and_goals(ddn, data)
+    base = LatentPlanningEnv(ddn, horizon=3, reset_source=data, batch_size=[4], seed=0)
+    env = TransformedEnv(base, Compose(StepCounter(), RewardSum(), InitTracker()))
+    check_env_specs(env)
+    check_env_specs(env, break_when_any_done="both")
+    rollout = env.rollout(7, break_when_any_done=False)
+    assert rollout.shape == (4, 7)
+    done = rollout["next", "done"].squeeze(-1)
+    assert done[:, [2, 5]].all() and done.sum() == 8  # the env ends every episode at its horizon
+    # StepCounter counts the env's own step_count, the same way
+    assert rollout["next", "step_count"].squeeze(-1)[0].tolist() == [1, 2, 3, 1, 2, 3, 1]
+    reward = rollout["next", "reward"].squeeze(-1)
+    episode = rollout["next", "episode_reward"].squeeze(-1)
+    assert torch.allclose(episode[:, 2], reward[:, :3].sum(-1), atol=1e-5)
+    assert torch.allclose(episode[:, 5], reward[:, 3:6].sum(-1), atol=1e-5)
+    assert (_rows_of(rollout["state"][:, 3], starts) >= 0).all()  # auto-reset: new real queries
+    # StepCounter(max_steps) adds truncation before the horizon
+    short = TransformedEnv(LatentPlanningEnv(ddn, 3, reset_source=data, batch_size=[4]), StepCounter(max_steps=2))
+    assert short.rollout(2, break_when_any_done=False)["next", "truncated"][:, -1].all()
+    # a collector, batched
+    collector = Collector(env, None, frames_per_batch=24, total_frames=48)
+    batches = list(collector)
+    collector.shutdown()
+    assert len(batches) == 2 and all(b.shape == (4, 6) for b in batches)
+    for b in batches:
+        assert b["next", "done"].sum() == 8
+        assert (_rows_of(b["state"][b["is_init"].squeeze(-1)], starts) >= 0).all()
+
+
+def test_partial_reset_keeps_the_other_episodes():
+    from ddn_rl.envs import LatentPlanningEnv
+
+    data, ddn = _synthetic(), make_ddn()
+    env = LatentPlanningEnv(ddn, horizon=3, reset_source=data, batch_size=[4], seed=1)
+    td = env.reset()
+    td["action"] = torch.tensor([0, 1, 2, 3])
+    td = env.step(td)
+    from torchrl.envs.utils import step_mdp
+
+    nxt = step_mdp(td)
+    nxt["_reset"] = torch.tensor([True, False, True, False]).unsqueeze(-1)
+    before = nxt.clone()
+    out = env.reset(nxt)
+    assert torch.equal(out["state"][[1, 3]], before["state"][[1, 3]])
+    assert (out["step_count"][[1, 3]] == 1).all() and (out["step_count"][[0, 2]] == 0).all()
+    assert (out["prev_action"][[0, 2]] == ddn.start_token).all()
+
+
+# ---- relaxed actions: TorchRL's CEMPlanner / MPPIPlanner on the latent env ---------------------------------
+def test_action_modes_step_the_same_world_model():
+    from ddn_rl.envs import LatentPlanningEnv
+
+    ddn = make_ddn()
+    ids = torch.tensor([0, 3, 4])
+    start = TensorDict({"state": torch.randn(3, L), "goal_state": torch.randn(3, L)}, [3])
+    ref = LatentPlanningEnv(ddn, 2).step(LatentPlanningEnv(ddn, 2).reset(start.clone()).set("action", ids))["next"]
+    logits = torch.randn(3, A).scatter(-1, ids[:, None], 10.0)
+    for mode, relaxation, action in (("one_hot", "soft", torch.nn.functional.one_hot(ids, A).bool()),
+                                     ("logits", "argmax", logits)):
+        env = LatentPlanningEnv(ddn, 2, action_mode=mode, relaxation=relaxation)
+        nxt = env.step(env.reset(start.clone()).set("action", action))["next"]
+        assert torch.allclose(nxt["state"], ref["state"], atol=1e-6) and torch.equal(nxt["prev_action"], ids)
+    soft = LatentPlanningEnv(ddn, 2, action_mode="logits")
+    nxt = soft.step(soft.reset(start.clone()).set("action", logits))["next"]
+    with torch.no_grad():
+        expected = ddn.forward_dynamics(start["state"], torch.softmax(logits, -1) @ ddn.action_embedding.all_actions()).mean
+    assert torch.allclose(nxt["state"], expected, atol=1e-6) and torch.equal(nxt["prev_action"], ids)
+    with pytest.raises(ValueError, match="action_mode"):
+        LatentPlanningEnv(ddn, 2, action_mode="gaussian")
+
+
+class _ZeroValue(torch.nn.Module):
+    def forward(self, state):
+        return torch.zeros(*state.shape[:-1], 1)
+
+
+@pytest.mark.parametrize("planner", ["cem", "mppi"])
+@pytest.mark.parametrize("relaxation", ["soft", "argmax"])
+def test_torchrl_planners_run_on_the_relaxed_action(planner, relaxation):
+    from torchrl.modules import CEMPlanner, MPPIPlanner, ValueOperator
+    from torchrl.objectives.value import TDLambdaEstimator
+
+    from ddn_rl.envs import LatentPlanningEnv
+
+    ddn = make_ddn()
+    env = LatentPlanningEnv(ddn, horizon=3, action_mode="logits", relaxation=relaxation)
+    if planner == "cem":
+        policy = CEMPlanner(env, planning_horizon=3, optim_steps=3, num_candidates=32, top_k=4)
+    else:
+        value = ValueOperator(_ZeroValue(), in_keys=["state"])
+        advantage = TDLambdaEstimator(gamma=1.0, lmbda=1.0, value_network=value)
+        policy = MPPIPlanner(env, advantage, temperature=1.0, planning_horizon=3, optim_steps=3, num_candidates=32, top_k=4)
+    start = env.reset(TensorDict({"state": torch.randn(5, L), "goal_state": torch.randn(5, L)}, [5]))
+    torch.manual_seed(0)
+    with torch.no_grad():
+        rollout = env.rollout(3, policy, tensordict=start, auto_reset=False)
+    plan = env.action_ids(rollout["action"])
+    assert plan.shape == (5, 3) and plan.dtype == torch.int64 and ((plan >= 0) & (plan < A)).all()
+    assert rollout["next", "done"][:, -1].all()

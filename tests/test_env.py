@@ -28,7 +28,7 @@ def queries(batch, seed=1):
 
 @pytest.mark.parametrize("overrides", [{}, {"use_forward_dynamics": False}, {"use_conjugate_dynamics": False}])
 def test_check_env_specs(overrides):
-    env = LatentPlanningEnv(make_ddn(**overrides), horizon=3)
+    env = LatentPlanningEnv(make_ddn(**overrides), horizon=3, reset_source="normal")
     check_env_specs(env)
     check_env_specs(env, tensordict=env.reset(env.encode_queries(queries(4))))
     assert not env.batch_locked and env.batch_size == torch.Size([])
@@ -109,7 +109,7 @@ def lively_ddn():
 def test_rollout_with_P_policy_batched_and_unbatched():
     ddn = lively_ddn()
     policy = ddn.action_prior_module(action_key="action")
-    env = TransformedEnv(LatentPlanningEnv(ddn, horizon=3), recurrent_state_primer(policy))
+    env = TransformedEnv(LatentPlanningEnv(ddn, horizon=3, reset_source="normal"), recurrent_state_primer(policy))
     check_env_specs(env)
     td = queries(6)
     with torch.no_grad():

@@ -12,12 +12,20 @@ Observation (all carried from step to step, so they travel with beams):
 ``state``          ``[L]``     the latent state ``x_t`` (``f(o_t)`` after a reset)
 ``goal_state``     ``[L]``     the goal latent ``x_g = f(o_g)``, constant over an episode
 ``prev_action``    ``[]``      the previous action, ``A`` (P's start token) after a reset
-``step_count``     ``[]``      the number of steps taken, int64
+``step_count``     ``[1]``     the number of steps taken, int64 (TorchRL's ``StepCounter`` layout)
 =================  ==========  ========================================================
 
-The action is an int64 id in ``[0, A)`` (a ``Categorical`` spec). A step sets
-``state <- T(state, g(action))`` (the mean prediction), ``prev_action <- action``, increments
-``step_count`` and gives the reward (``reward=``):
+The action (``action_mode=``) is
+
+- ``"categorical"`` (default): an int64 id in ``[0, A)`` (a ``Categorical`` spec);
+- ``"one_hot"``: a one-hot vector ``[A]`` (a ``OneHot`` spec, as DQN's ``QValueActor`` writes it);
+- ``"logits"``: real scores ``[A]`` (an ``Unbounded`` float spec), the relaxed action that TorchRL's
+  ``CEMPlanner`` / ``MPPIPlanner`` sample from a Gaussian: T steps on the expected embedding
+  ``softmax(a) @ E`` (``relaxation="soft"``, E = g's table) or on ``g(argmax a)`` (``"argmax"``).
+
+A step sets ``state <- T(state, g(action))`` (the mean prediction), ``prev_action <- the action's id``
+(:meth:`LatentPlanningEnv.action_ids`: the argmax of a vector action), increments ``step_count`` and
+gives the reward (``reward=``):
 
 - ``"neg_sq_dist"`` (default): ``-||x_{t+1} - x_g||²``, the score DDN's planner ranks beams by;
 - ``"neg_dist"``: ``-||x_{t+1} - x_g||``;
@@ -29,11 +37,28 @@ model: the state never moves, the assumption that ablation plans under.
 
 Reset: pass a tensordict with start and goal as observations (``observation``,
 ``goal_observation``: encoded with f) or as latents (``state``, ``goal_state``); optionally
-``prev_action`` and ``step_count``. With no tensordict (or neither form), ``x`` and ``x_g`` are drawn
-from a standard normal — handy for spec checks and random exploration. As everywhere in TorchRL, the
-other entries of the tensordict passed to ``reset`` stay in its output. A ``TransformedEnv`` hands
-only the state entries (the four above) to the base env's reset, so through transforms give latents:
-:meth:`LatentPlanningEnv.encode_queries` turns observations into them.
+``prev_action`` and ``step_count``. A reset that gives neither form draws its queries from the env's
+``reset_source`` (:mod:`ddn_rl.envs.sources`): a dataset split (start and goal observations of
+uniformly drawn windows, encoded with f: collectors start from real queries), a TensorDict of
+queries, or ``"normal"`` (``N(0, I)`` latents, for spec checks only: their norm is about ``sqrt(L)``,
+11.3 at L = 128, against 1.84 for encoded stand-in features). Without a ``reset_source`` such a reset
+raises :class:`LatentEnvInputError` rather than invent a query, except the automatic resets of a
+rollout that goes on past ``done`` (``_reset`` set), which restart from ``N(0, I)`` latents: TorchRL's
+MPC planners (``CEMPlanner``) roll out past the horizon and mask what follows ``done`` (a collector
+cannot get there without a source: its first reset raises). As everywhere in TorchRL, the other
+entries of the tensordict passed to ``reset`` stay in its output.
+
+A ``TransformedEnv`` hands only the state entries (the four above) to the base env's reset: observations
+given to ``TransformedEnv(env, ...).reset(td)`` never reach it. Without a ``reset_source`` that reset
+raises (the message says why); with one, the source's queries are used, so through transforms give
+latents (:meth:`LatentPlanningEnv.encode_queries`) or let the source draw.
+
+Batches: with the default ``batch_size=()`` the env is not batch-locked (one instance steps any batch
+shape: the planners' mode). TorchRL's transforms that build entries from the specs (``RewardSum``) and
+collectors need the batch in the specs: ``LatentPlanningEnv(ddn, T, batch_size=[N], reset_source=...)``
+is an env of ``N`` parallel episodes, reset, partially reset and collected like any batched TorchRL
+env. ``StepCounter`` on top counts the same ``step_count`` entry the same way (its ``max_steps`` adds
+truncation; the env still ends every episode at ``horizon``).
 
 To run P as a policy, add its recurrent state to the env with a primer. ``ActionPrior``'s own
 ``make_tensordict_primer()`` (also reachable as :func:`recurrent_state_primer`) makes zeros of the
@@ -47,7 +72,7 @@ Examples:
     >>> from ddn_rl.modules import DDNConfig, DualDynamicsNetwork
     >>> ddn = DualDynamicsNetwork(16, 5, DDNConfig(latent_dim=8, hidden_dim=8, prior_hidden=8))
     >>> env = LatentPlanningEnv(ddn, horizon=3)
-    >>> check_env_specs(env)
+    >>> check_env_specs(LatentPlanningEnv(ddn, horizon=3, reset_source="normal"))
     >>> policy = ddn.action_prior_module(action_key="action")
     >>> penv = TransformedEnv(env, recurrent_state_primer(policy))
     >>> start = TensorDict({"observation": torch.randn(4, 16), "goal_observation": torch.randn(4, 16)}, [4])
@@ -63,13 +88,21 @@ import math
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
-__all__ = ["LatentPlanningEnv", "REWARDS", "all_finite", "squared_distance", "recurrent_state_primer", "LatentEnvInputError"]
+from ddn_rl.envs.sources import NormalQueries, as_query_source
+
+__all__ = [
+    "ACTION_MODES", "LatentPlanningEnv", "REWARDS", "RELAXATIONS", "all_finite", "squared_distance",
+    "recurrent_state_primer", "LatentEnvInputError",
+]
 
 #: the reward functions :class:`LatentPlanningEnv` offers
 REWARDS = ("neg_sq_dist", "neg_dist", "success_bonus")
+#: the action forms of :class:`LatentPlanningEnv` (``action_mode=``) and the relaxations of ``"logits"``
+ACTION_MODES = ("categorical", "one_hot", "logits")
+RELAXATIONS = ("soft", "argmax")
 
 
 class LatentEnvInputError(ValueError):
@@ -143,6 +176,13 @@ class LatentPlanningEnv(ModelBasedEnvBase):
             (default 1e-5, the paper's ε).
         success_bonus: the bonus of ``"success_bonus"``.
         device: device of the specs and outputs (default: the device of the model's parameters).
+        reset_source: where a reset without start and goal draws them: a dataset split, a TensorDict
+            of queries, ``"normal"`` or a :class:`~ddn_rl.envs.sources.QuerySource` (default None:
+            such a reset raises).
+        action_mode: one of :data:`ACTION_MODES`; ``relaxation``: one of :data:`RELAXATIONS` (``"logits"`` only).
+        batch_size: ``()`` (default, not batch-locked) or ``[N]``: ``N`` parallel episodes in the specs.
+        seed: seed of the reset source's draws (default: drawn from torch's global generator);
+            ``env.set_seed`` reseeds it.
 
     The keys and semantics are in the module docstring.
     """
@@ -155,7 +195,17 @@ class LatentPlanningEnv(ModelBasedEnvBase):
         success_threshold: float = 1e-5,
         success_bonus: float = 1.0,
         device=None,
+        *,
+        reset_source=None,
+        action_mode: str = "categorical",
+        relaxation: str = "soft",
+        batch_size=(),
+        seed: int | None = None,
     ):
+        if action_mode not in ACTION_MODES:
+            raise ValueError(f"action_mode: {action_mode!r} is not one of {list(ACTION_MODES)}")
+        if relaxation not in RELAXATIONS:
+            raise ValueError(f"relaxation: {relaxation!r} is not one of {list(RELAXATIONS)}")
         if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
             raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
         if reward not in REWARDS:
@@ -165,32 +215,50 @@ class LatentPlanningEnv(ModelBasedEnvBase):
         if device is None:
             device = next(ddn.parameters()).device
         world_model = ddn.world_model_module() if ddn.forward_dynamics is not None else _IdentityWorldModel()
-        super().__init__(world_model, device=device, batch_size=torch.Size([]))
+        super().__init__(world_model, device=device, batch_size=torch.Size(batch_size))
         self.ddn = ddn
+        self.action_mode = action_mode
+        self.relaxation = relaxation
+        self.reset_source = as_query_source(reset_source, ddn.latent_dim)
+        self._generator = torch.Generator(device=self.device)
+        self._generator.manual_seed(int(torch.randint(0, 2**62, ())) if seed is None else int(seed))
         self.horizon = int(horizon)
         self.reward_type = reward
         self.success_threshold = float(success_threshold)
         self.success_bonus = float(success_bonus)
         latent, actions = ddn.latent_dim, ddn.num_actions
-        self.observation_spec = Composite(
+        observation_spec = Composite(
             state=Unbounded(shape=(latent,), dtype=torch.float32, device=self.device),
             goal_state=Unbounded(shape=(latent,), dtype=torch.float32, device=self.device),
             prev_action=Categorical(actions + 1, shape=(), dtype=torch.int64, device=self.device),
-            step_count=Bounded(0, self.horizon, shape=(), dtype=torch.int64, device=self.device),
+            step_count=Bounded(0, self.horizon, shape=(1,), dtype=torch.int64, device=self.device),
             shape=(),
             device=self.device,
         )
-        # the same entries are the env's state: what reset and step read (TransformedEnv passes only these on)
-        self.state_spec = self.observation_spec.clone()
-        self.action_spec = Categorical(actions, shape=(), dtype=torch.int64, device=self.device)
-        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
-        self.done_spec = Composite(
+        done_spec = Composite(
             done=Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
             terminated=Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
             truncated=Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
             shape=(),
             device=self.device,
         )
+        if action_mode == "categorical":
+            action_spec = Categorical(actions, shape=(), dtype=torch.int64, device=self.device)
+        elif action_mode == "one_hot":
+            action_spec = OneHot(actions, device=self.device)
+        else:
+            action_spec = Unbounded(shape=(actions,), dtype=torch.float32, device=self.device)
+        batch = tuple(self.batch_size)
+
+        def batched(spec):  # the specs of N parallel episodes (batch_size=[N]), or as they are
+            return spec.expand(*batch, *spec.shape) if batch else spec
+
+        self.observation_spec = batched(observation_spec)
+        # the same entries are the env's state: what reset and step read (TransformedEnv passes only these on)
+        self.state_spec = self.observation_spec.clone()
+        self.action_spec = batched(action_spec)
+        self.reward_spec = batched(Unbounded(shape=(1,), dtype=torch.float32, device=self.device))
+        self.done_spec = batched(done_spec)
 
     # tensor-level pieces, shared with the planners ---------------------------------------------
     def reward_from_distance(self, sq_dist: torch.Tensor) -> torch.Tensor:
@@ -200,6 +268,33 @@ class LatentPlanningEnv(ModelBasedEnvBase):
         if self.reward_type == "neg_dist":
             return -sq_dist.clamp_min(0).sqrt()
         return -sq_dist + self.success_bonus * (sq_dist < self.success_threshold).to(sq_dist.dtype)
+
+    def action_ids(self, action: torch.Tensor) -> torch.Tensor:
+        """The action ids ``[...]`` of actions of this env's ``action_mode`` (the argmax of a vector action).
+
+        Examples:
+            >>> import torch
+            >>> from ddn_rl.modules import DDNConfig, DualDynamicsNetwork
+            >>> ddn = DualDynamicsNetwork(16, 5, DDNConfig(latent_dim=8, hidden_dim=8, prior_hidden=8))
+            >>> LatentPlanningEnv(ddn, 2, action_mode="logits").action_ids(torch.tensor([[0.1, 2.0, -1, 0, 0]])).tolist()
+            [1]
+        """
+        if self.action_mode == "categorical":
+            return action.to(torch.int64)
+        if action.dtype == torch.bool:
+            action = action.to(torch.uint8)
+        return action.argmax(-1)
+
+    def model_action(self, action: torch.Tensor) -> torch.Tensor:
+        """What T is stepped with: ids, or the softmax probabilities of ``"logits"`` with ``relaxation="soft"``
+        (their expected embedding, see :func:`~ddn_rl.modules.embed_actions`)."""
+        if self.action_mode == "logits" and self.relaxation == "soft":
+            return torch.softmax(action.to(torch.float32), dim=-1)
+        return self.action_ids(action)
+
+    def _set_seed(self, seed: int | None) -> None:
+        """Seeds the reset source's draws."""
+        self._generator.manual_seed(int(torch.randint(0, 2**62, ())) if seed is None else int(seed))
 
     def encode_queries(self, tensordict: TensorDictBase) -> TensorDictBase:
         """``observation`` / ``goal_observation`` -> a new tensordict with ``state`` / ``goal_state`` (f).
@@ -224,22 +319,25 @@ class LatentPlanningEnv(ModelBasedEnvBase):
     # EnvBase -------------------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         batch = tensordict.batch_size if tensordict is not None else self.batch_size
-        latent = self.ddn.latent_dim
-        state = self._latent(tensordict, "state", "observation", batch)
-        goal = self._latent(tensordict, "goal_state", "goal_observation", batch)
+        # a `_reset` mask (a rollout or collector past `done`, or a partial reset): the episodes it marks
+        # restart from fresh queries (TorchRL keeps the others), whatever the running state entries say
+        automatic = tensordict is not None and "_reset" in tensordict.keys()
+        inputs = None if automatic else tensordict
+        state = self._latent(inputs, "state", "observation", batch)
+        goal = self._latent(inputs, "goal_state", "goal_observation", batch)
         if state is None and goal is None:
-            state = torch.randn(*batch, latent, device=self.device)
-            goal = torch.randn(*batch, latent, device=self.device)
+            state, goal = self._draw_queries(batch, automatic)
         elif state is None or goal is None:
             missing = "start (state or observation)" if state is None else "goal (goal_state or goal_observation)"
             raise LatentEnvInputError(f"reset: the {missing} is missing; give both start and goal, or neither")
-        prev = None if tensordict is None else tensordict.get("prev_action", None)
+        prev = None if inputs is None else inputs.get("prev_action", None)
         if prev is None:
             prev = torch.full(batch, self.ddn.start_token, dtype=torch.int64, device=self.device)
-        steps = None if tensordict is None else tensordict.get("step_count", None)
+        steps = None if inputs is None else inputs.get("step_count", None)
         if steps is None:
             steps = torch.zeros(batch, dtype=torch.int64, device=self.device)
-        done = (steps >= self.horizon).reshape(*batch, 1)
+        steps = steps.reshape(*batch, 1)
+        done = steps >= self.horizon
         return TensorDict(
             {
                 "state": state,
@@ -253,6 +351,30 @@ class LatentPlanningEnv(ModelBasedEnvBase):
             batch_size=batch,
             device=self.device,
         )
+
+    def _draw_queries(self, batch: torch.Size, automatic: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        """Start and goal latents ``[*batch, L]`` of queries drawn from the reset source.
+
+        Without a source, an automatic reset (``_reset`` set: a rollout or collector going on past
+        ``done``) restarts from ``N(0, I)`` latents: TorchRL's MPC planners roll out past the horizon
+        and mask what comes after ``done``. Any other reset raises.
+        """
+        source = self.reset_source
+        if source is None and automatic:
+            source = NormalQueries(self.ddn.latent_dim)
+        if source is None:
+            raise LatentEnvInputError(
+                "reset: no start and goal (state/goal_state or observation/goal_observation) were given and the env "
+                "has no reset_source. Through a TransformedEnv only the env's state entries reach its reset: give "
+                "latents there (env.encode_queries(td)). Or build the env with reset_source=<a dataset split, a "
+                "TensorDict of queries, or 'normal' for N(0, I) latents>"
+            )
+        n = batch.numel()
+        queries = source.sample(n, self._generator)
+        state = self._latent(queries, "state", "observation", queries.batch_size)
+        goal = self._latent(queries, "goal_state", "goal_observation", queries.batch_size)
+        latent = self.ddn.latent_dim
+        return state.reshape(*batch, latent), goal.reshape(*batch, latent)
 
     def _latent(self, tensordict, latent_key, observation_key, batch):
         if tensordict is None:
@@ -270,16 +392,18 @@ class LatentPlanningEnv(ModelBasedEnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         inputs = tensordict.select("state", "action").copy()
+        action = inputs.get("action")
+        inputs.set("action", self.model_action(action))
         next_state = self.world_model(inputs).get(("next", "state"))
         goal = tensordict.get("goal_state")
-        steps = tensordict.get("step_count") + 1
+        steps = tensordict.get("step_count").reshape(*tensordict.batch_size, 1) + 1
         reward = self.reward_from_distance(squared_distance(next_state, goal)).unsqueeze(-1)
-        done = (steps >= self.horizon).unsqueeze(-1)
+        done = steps >= self.horizon
         return TensorDict(
             {
                 "state": next_state,
                 "goal_state": goal,
-                "prev_action": tensordict.get("action").to(torch.int64),
+                "prev_action": self.action_ids(action),
                 "step_count": steps,
                 "reward": reward,
                 "done": done,

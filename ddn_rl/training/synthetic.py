@@ -130,6 +130,10 @@ class SyntheticWindows:
         idx = torch.randint(0, self.num_windows, (batch_size or self.batch_size,), generator=self._rng)
         return self._data[idx]
 
+    def get_windows(self, windows: torch.Tensor) -> TensorDict:
+        """The windows with the given ids as a ``[len(windows), T]`` batch (as ``CrossTaskPlanning.get_windows``)."""
+        return self._data[torch.as_tensor(windows, dtype=torch.int64).reshape(-1)]
+
     def iter_windows(self, batch_size: int | None = None, shard: tuple[int, int] | None = None) -> Iterator[TensorDict]:
         """Every window once (of ``shard=(rank, world_size)``: a contiguous block), in order, as ``[b, T]``."""
         batch_size = batch_size or self.batch_size
