@@ -306,3 +306,24 @@ def test_prior_head_decoder_is_p_predicting_a_latent_action_decoded_by_h():
     assert grad_norm(out["loss_action_prior"], ddn.action_decoder.parameters()) > 0  # P's CE trains h too
     with pytest.raises(ValueError, match="model.prior_head"):
         make_ddn(prior_head="mlp")
+
+
+def test_a_users_own_t_and_p_as_tensordict_modules_plug_into_the_loss():
+    from tensordict.nn import TensorDictModule
+
+    from ddn_rl.modules.dynamics import as_conjugate_dynamics, as_forward_dynamics
+
+    ddn, batch = make_ddn(), make_batch()
+    reference = DDNLoss(ddn)(batch)
+    t, p = ddn.forward_dynamics, ddn.conjugate_dynamics
+    user_t = TensorDictModule(lambda x, a: t(x, a).mean, in_keys=["state", "action_embedding"], out_keys=[("next", "state")])
+    user_p = TensorDictModule(lambda x, a, g, h: p.step(x, a, g, h),
+                              in_keys=["state", "prev_action_embedding", "goal_state", "recurrent_state"],
+                              out_keys=["action_logits", ("next", "recurrent_state")])
+    ddn.forward_dynamics = as_forward_dynamics(user_t)
+    ddn.conjugate_dynamics = as_conjugate_dynamics(user_p, (p.num_layers, p.hidden_size))
+    out = DDNLoss(ddn)(batch)
+    for key in reference.keys():
+        assert torch.allclose(out[key], reference[key], atol=1e-6), key
+    total(out).backward()
+    assert t.net[0].weight.grad is not None and p.gru.weight_hh_l0.grad is not None

@@ -189,7 +189,7 @@ def test_factorised_prior_matches_propose(layers):
     ddn = make_ddn(prior_layers=layers)
     search = LatentSearch(ddn)
     ctx = search.context()
-    assert ctx.prev_table is not None  # the fast path is the one under test
+    assert ctx.prior_tables is not None  # the fast path is the one under test
     x, goal = torch.randn(3, 4, L), torch.randn(3, 1, L)
     prev = torch.randint(0, A + 1, (3, 4))
     with torch.no_grad():
@@ -203,6 +203,32 @@ def test_factorised_prior_matches_propose(layers):
         shared = search.log_prior(ctx, x, prev, goal, hidden)
         expanded = search.log_prior(ctx, x, prev, goal, hidden.expand(3, 4, layers, 8).contiguous())
         assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(shared, expanded))
+
+
+@pytest.mark.parametrize("score", ["distance", "likelihood"])
+def test_a_users_own_t_and_p_plug_into_the_planners(score):
+    # T and P given as TensorDict modules (no planning kernels): the plain-call path, same plans
+    from tensordict.nn import TensorDictModule
+
+    from ddn_rl.modules.dynamics import as_conjugate_dynamics, as_forward_dynamics
+
+    ddn, td = make_ddn(), queries(5)
+    opts = dict(beam_width=6, expand_k=3, score=score, prior_weight=0.5)
+    fast = {cls: cls(ddn, T, **opts).plan(td.clone()) for cls in (BeamPlanner, QueuePlanner)}
+    t, p = ddn.forward_dynamics, ddn.conjugate_dynamics
+    ddn.forward_dynamics = as_forward_dynamics(
+        TensorDictModule(lambda x, a: t(x, a).mean, in_keys=["state", "action_embedding"], out_keys=[("next", "state")]))
+    ddn.conjugate_dynamics = as_conjugate_dynamics(
+        TensorDictModule(lambda x, a, g, h: p.step(x, a, g, h), in_keys=["state", "prev_action_embedding", "goal_state", "recurrent_state"],
+                         out_keys=["action_logits", ("next", "recurrent_state")]), (p.num_layers, p.hidden_size))
+    search = LatentSearch(ddn)
+    ctx = search.context()
+    assert ctx.dynamics_table is None and ctx.prior_tables is None  # the plain calls are the ones under test
+    for cls, ref in fast.items():
+        out = cls(ddn, T, **opts).plan(td.clone())
+        assert torch.equal(out["plans"], ref["plans"]), cls
+        assert torch.allclose(out["plans_score"], ref["plans_score"], atol=1e-5)
+        assert torch.allclose(out["plan_states"], ref["plan_states"], atol=1e-5)
 
 
 def test_scratch_memory_gives_the_same_successors_and_scores():

@@ -24,6 +24,11 @@ Output entries (weights applied inside, as in TorchRL's ``WorldModelLoss``):
   as ``latent_std`` and ``latent_pairwise_distance`` falling towards 0 while ``latent_error`` falls
   with them (T predicts a constant perfectly); ``latent_error_relative`` stays near or above 1.
 
+T and P are used only through their interface (:mod:`ddn_rl.modules.dynamics`): ``T(x, ā)`` returns a
+Gaussian prediction and ``P.step(x, ā_prev, x_g, h)`` the logits and P's next state, so a user's own T
+or P, or one given as a TensorDict module (``ddn.forward_dynamics = as_forward_dynamics(module)``), is
+trained by this loss unchanged.
+
 The ablations are configurations of the same loss: without T ("w/o T") P's state input is the start
 state at every step and the loss is ``L_P``; without P ("w/o P") T is rolled out on the true actions
 and the loss is ``α·L_T + φ``.
@@ -425,7 +430,7 @@ class DDNLoss(LossModule):
                     out["action_accuracy_per_step"] = correct.mean(0)
                 out["reconstruction_accuracy"] = (recon_logits.argmax(-1) == action).float().mean()
                 if world_model is not None:
-                    if world_model.learned_variance:
+                    if getattr(world_model, "learned_variance", True):  # a T of unknown form: measure it
                         err = (torch.stack(pred_steps, 1) - targets).pow(2).sum(-1).mean()
                     else:  # the fixed-variance NLL is half the squared error
                         err = 2.0 * nll.detach()

@@ -40,6 +40,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
+from ddn_rl.modules.dynamics import ScratchMemory
 from ddn_rl.planners.base import LatentMPCPlanner
 from ddn_rl.planners.search import PlanningInputError, SearchStart, positive_int
 
@@ -138,7 +139,7 @@ class BeamPlanner(LatentMPCPlanner):
         def run(block):
             own = getattr(local, "ctx", None)
             if own is None:  # the tables are shared, the scratch memory is per thread
-                own = local.ctx = dataclasses.replace(ctx, buffers={})
+                own = local.ctx = dataclasses.replace(ctx, scratch=ScratchMemory())
             with torch.set_grad_enabled(grad):
                 return self._search_block(own, block, horizon)
 

@@ -23,13 +23,18 @@ full model can be planned with either ablation. :class:`LatentSearch` holds thes
 one model, so that the beam planner, the queue planner and the exhaustive reference rank plans
 identically.
 
+The score itself is :func:`ddn_rl.envs.score.plan_score`, the function the latent env's reward
+calls too. T and P are used only through their interface (:mod:`ddn_rl.modules.dynamics`), so a
+user's own T or P plugs in.
+
 Speed: T's first layer sees ``[x, g(a)]``, so its pre-activation splits into ``W_x x + W_a g(a)``;
-the second term is precomputed for all actions once per search (:meth:`LatentSearch.context`), and
-expanding a state with ``k`` actions costs one ``W_x x`` plus ``k`` additions before the remaining
-layers (:meth:`LatentSearch.successors`). P's GRU input ``[x, g(a_prev), x_g]`` is split the same
-way: the action term is a table lookup and the goal term is computed once per goal, not per beam
-(:meth:`LatentSearch.log_prior`). Both are exact (tests check them against ``ddn.transition`` and
-``ddn.propose``) and fall back to the plain module calls for modules of another form.
+the second term is precomputed for all actions once per search (``T.action_table``, in
+:meth:`LatentSearch.context`), and expanding a state with ``k`` actions costs one ``W_x x`` plus ``k``
+additions before the remaining layers (``T.successors``, ``T.goal_offsets``). P's GRU input
+``[x, g(a_prev), x_g]`` is split the same way (``P.prepare``, ``P.log_prior_step``): the action term
+is a table lookup and the goal term is computed once per goal, not per beam. These kernels are
+methods of the modules that own the weight layout; they are exact (tests check them against
+``ddn.transition`` and ``ddn.propose``), and a module without them is planned with its plain calls.
 
 Examples:
     >>> import torch
@@ -48,12 +53,13 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
-from torch import nn
 
 from ddn_rl.envs.latent import all_finite, squared_distance
-from ddn_rl.modules.dynamics import ConjugateDynamics, ForwardDynamics
+from ddn_rl.envs.score import plan_score
+from ddn_rl.modules.dynamics import ScratchMemory
 
 __all__ = ["MODES", "EXPANSIONS", "SCORES", "GOAL_TERMS", "LatentSearch", "PlanningInputError", "SearchStart", "resolve_mode"]
 
@@ -106,21 +112,20 @@ class SearchStart:
 
 @dataclass
 class SearchContext:
-    """Per-search precomputations (recomputed on each search: the weights may have changed)."""
+    """Per-search precomputations (recomputed on each search: the weights may have changed).
 
-    action_table: torch.Tensor | None  # g(a) projected by T's first layer (+ bias) [A+1, hidden]
-    prev_table: torch.Tensor | None = None  # g(a) projected by P's first GRU input weights (+ biases) [A+1, 3H]
-    prior_biases: list = field(default_factory=list)  # per GRU layer: b_ih with b_hh's r, z parts folded in [3H]
-    buffers: dict = field(default_factory=dict)  # scratch memory reused across the steps of a search
+    ``dynamics_table`` is ``T.action_table(g(every action))`` and ``prior_tables`` is
+    ``P.prepare(g(every action))`` (None: that module is planned with its plain calls);
+    ``scratch`` is the memory the kernels reuse across the steps of a search (one per thread).
+    """
+
+    dynamics_table: torch.Tensor | None
+    prior_tables: Any = None
+    scratch: ScratchMemory = field(default_factory=ScratchMemory)
 
     def buffer(self, name: str, shape: tuple, like: torch.Tensor) -> torch.Tensor:
         """A scratch tensor of ``shape`` (contents undefined), reused by later calls with the same name."""
-        numel = math.prod(shape)
-        buf = self.buffers.get(name)
-        if buf is None or buf.numel() < numel or buf.device != like.device or buf.dtype != like.dtype:
-            buf = torch.empty(numel, device=like.device, dtype=like.dtype)
-            self.buffers[name] = buf
-        return buf[:numel].view(shape)
+        return self.scratch.buffer(name, shape, like)
 
 
 class LatentSearch:
@@ -154,25 +159,6 @@ class LatentSearch:
             logger.info("prior_weight=%s is ignored in mode %r", prior_weight, self.mode)
             prior_weight = 0.0
         self.prior_weight = prior_weight
-        fd = ddn.forward_dynamics
-        self._factorised = (
-            fd is not None
-            and type(fd).forward is ForwardDynamics.forward
-            and isinstance(fd.net[0], nn.Linear)
-            and fd.net[0].in_features == ddn.latent_dim + ddn.action_embedding.embedding_dim
-        )
-        cd = ddn.conjugate_dynamics
-        self._factorised_prior = (
-            cd is not None
-            and type(cd).step is ConjugateDynamics.step
-            and type(cd.gru) is nn.GRU
-            and cd.gru.bias
-            and cd.gru.batch_first
-            and not cd.gru.bidirectional
-            and cd.gru.dropout == 0
-            and cd.gru.input_size == ddn.latent_dim * (3 if cd.use_goal else 2)
-            and ddn.action_embedding.embedding_dim == ddn.latent_dim
-        )
 
     @property
     def num_actions(self) -> int:
@@ -266,84 +252,42 @@ class LatentSearch:
 
     # the search functions --------------------------------------------------------------------------
     def context(self) -> SearchContext:
-        """Precompute what does not depend on the queries: the action terms of T's and P's first layers."""
-        latent = self.ddn.latent_dim
-        embeddings = self.ddn.action_embedding.table.weight  # [A+1, L_a], the start token included
-        table = prev_table = None
-        if self.uses_dynamics and self._factorised:
-            first = self.ddn.forward_dynamics.net[0]
-            table = torch.addmm(first.bias, embeddings, first.weight[:, latent:].t())
-        biases = []
-        if self.uses_prior and self._factorised_prior:
-            gru = self.ddn.conjugate_dynamics.gru
-            size = gru.hidden_size
-            for layer in range(gru.num_layers):
-                bias = getattr(gru, f"bias_ih_l{layer}").clone()
-                bias[: 2 * size] += getattr(gru, f"bias_hh_l{layer}")[: 2 * size]  # r, z see b_ih + b_hh only as a sum
-                biases.append(bias)
-            prev_table = torch.addmm(biases[0], embeddings, gru.weight_ih_l0[:, latent : 2 * latent].t())
-        return SearchContext(table, prev_table, biases)
+        """Precompute what does not depend on the queries: the action terms of T's and P's first layers.
+
+        Each comes from the module that owns the layout (``T.action_table``, ``P.prepare``); a module
+        without those methods, or that returns None, is planned with its plain calls.
+        """
+        ddn = self.ddn
+        embeddings = ddn.embed(torch.arange(ddn.num_actions + 1, device=self.device))  # g of every action and the start token
+        fd, cd = ddn.forward_dynamics, ddn.conjugate_dynamics
+        table = fd.action_table(embeddings) if self.uses_dynamics and hasattr(fd, "action_table") else None
+        prior = cd.prepare(embeddings) if self.uses_prior and hasattr(cd, "prepare") else None
+        return SearchContext(table, prior)
 
     def log_prior(self, ctx: SearchContext, state, prev_action, goal, hidden):
         """``log P(· | state, prev_action, goal)`` ``[..., A]`` and P's next recurrent state.
 
         ``state [..., L]``, ``prev_action [...]``, ``goal`` broadcastable to ``state``, ``hidden``
-        ``[..., layers, H]`` or None (zeros). ``no_p``: the uniform ``-log A`` and no recurrent state.
+        ``[..., layers, H]`` broadcastable to ``state``'s batch shape (beams sharing their parent's) or
+        None (zeros). ``no_p``: the uniform ``-log A`` and no recurrent state.
         """
         if not self.uses_prior:
             shape = (*state.shape[:-1], self.num_actions)
             return torch.full(shape, -math.log(self.num_actions), device=state.device, dtype=state.dtype), None
-        if ctx.prev_table is None:  # a prior this module cannot factorise: the plain call
+        batch = state.shape[:-1]
+        if hidden is not None and hidden.shape[:-2] != batch:
+            try:
+                shared = torch.broadcast_shapes(hidden.shape[:-2], batch) == batch
+            except RuntimeError:
+                shared = False
+            if not shared:
+                raise PlanningInputError(f"recurrent state of shape {tuple(hidden.shape)} does not broadcast to the beams {tuple(batch)}")
+            if ctx.prior_tables is None:
+                hidden = hidden.expand(*batch, *hidden.shape[-2:])
+        if ctx.prior_tables is None:  # P's plain call
             logits, next_hidden = self.ddn.propose(state, prev_action, goal.expand_as(state), hidden)
             return torch.log_softmax(logits, dim=-1), next_hidden
-        return self._factorised_log_prior(ctx, state, prev_action, goal, hidden)
-
-    def _factorised_log_prior(self, ctx: SearchContext, state, prev_action, goal, hidden):
-        """P's GRU step with the input ``[x, g(a_prev), x_g]`` split as ``W_x x + W_a g(a_prev) + W_g x_g``.
-
-        The action term is a table lookup (:meth:`context`) and the goal term is computed once per
-        goal, not once per beam; the gates follow ``torch.nn.GRU``'s equations, with the r and z
-        parts of both biases summed once and the products accumulated in place.
-        """
-        cd = self.ddn.conjugate_dynamics
-        gru = cd.gru
-        latent, size = self.ddn.latent_dim, gru.hidden_size
-        batch = state.shape[:-1]
-        flat = state.reshape(-1, latent)
-        w_ih = gru.weight_ih_l0
-        gates_in = ctx.prev_table.index_select(0, prev_action.reshape(-1)).addmm_(flat, w_ih[:, :latent].t())
-        if cd.use_goal:
-            gates_in.view(*batch, 3 * size).add_(goal @ w_ih[:, 2 * latent :].t())  # [..., 1 or n, 3H], broadcast over the beams
-        rows = gates_in.shape[0]
-        # beams that share their parent (all children of one root) share its recurrent state: its
-        # W_hh h is computed once per parent and broadcast over the children
-        shared = hidden is not None and hidden.shape[:-2] != batch
-        if shared and torch.broadcast_shapes(hidden.shape[:-2], batch) != batch:
-            raise PlanningInputError(f"recurrent state of shape {tuple(hidden.shape)} does not broadcast to the beams {tuple(batch)}")
-        next_hidden = torch.empty(rows, gru.num_layers, size, device=state.device, dtype=state.dtype)
-        for layer in range(gru.num_layers):
-            w_hh, b_hh = getattr(gru, f"weight_hh_l{layer}"), getattr(gru, f"bias_hh_l{layer}")
-            if layer > 0:
-                gates_in = torch.addmm(ctx.prior_biases[layer], next_hidden[:, layer - 1], getattr(gru, f"weight_ih_l{layer}").t())
-            rz = gates_in[:, : 2 * size]
-            if hidden is None:
-                h = torch.zeros(rows, size, device=state.device, dtype=state.dtype)
-                h_n = b_hh[2 * size :].expand(rows, size).clone()
-            elif shared:
-                parent = hidden[..., layer, :]
-                gates_h = torch.mm(parent.reshape(-1, size), w_hh.t()).view(*parent.shape[:-1], 3 * size)
-                rz.view(*batch, 2 * size).add_(gates_h[..., : 2 * size])  # b_hh's r, z parts are in gates_in
-                h_n = (gates_h[..., 2 * size :] + b_hh[2 * size :]).expand(*batch, size).contiguous().view(rows, size)
-                h = parent.expand(*batch, size).reshape(rows, size)
-            else:
-                h = hidden[..., layer, :].reshape(-1, size)
-                rz.addmm_(h, w_hh[: 2 * size].t())
-                h_n = torch.addmm(b_hh[2 * size :], h, w_hh[2 * size :].t())
-            rz.sigmoid_()
-            n = h_n.mul_(rz[:, :size]).add_(gates_in[:, 2 * size :]).tanh_()  # tanh(W_in x + b_in + r (W_hn h + b_hn))
-            torch.lerp(n, h, rz[:, size:], out=next_hidden[:, layer])  # (1 - z) n + z h
-        log_prior = torch.log_softmax(cd.head(next_hidden[:, -1]), dim=-1).view(*batch, -1)
-        return log_prior, next_hidden.view(*batch, gru.num_layers, size)
+        return self.ddn.conjugate_dynamics.log_prior_step(ctx.prior_tables, state, prev_action, goal, hidden)
 
     def candidates(self, log_prior: torch.Tensor, k: int, expansion: str = "topk"):
         """The ``k`` actions each node expands, ``(actions [..., k], their log P [..., k])``.
@@ -362,28 +306,6 @@ class LatentSearch:
         actions = keys.topk(k, dim=-1, sorted=False).indices  # their order does not matter
         return actions, log_prior.gather(-1, actions)
 
-    def _layers(self, ctx: SearchContext, state: torch.Tensor, actions: torch.Tensor, layers, reuse: bool) -> torch.Tensor:
-        """T's factorised first layer on every (state, action) pair, then ``layers``: ``[rows, width]``.
-
-        The first pre-activation is ``(W_a g(a) + b)`` from the context's table plus ``W_x x`` once per
-        state; with ``reuse`` every result lives in the context's scratch memory.
-        """
-        first = self.ddn.forward_dynamics.net[0]
-        rows = actions.numel()
-        state_term = state @ first.weight[:, : self.ddn.latent_dim].t()  # [..., hidden], once per state
-        dst = ctx.buffer("T0", (rows, first.out_features), state) if reuse else None
-        out = torch.index_select(ctx.action_table, 0, actions.reshape(-1), out=dst)
-        out.view(*actions.shape, -1).add_(state_term.unsqueeze(-2))  # T's first pre-activation, in memory we own
-        for i, layer in enumerate(layers, start=1):
-            if type(layer) is nn.ReLU:
-                out = out.relu_()
-            elif type(layer) is nn.Linear:
-                dst = ctx.buffer(f"T{i}", (rows, layer.out_features), state) if reuse else None
-                out = torch.mm(out, layer.weight.t(), out=dst) if layer.bias is None else torch.addmm(layer.bias, out, layer.weight.t(), out=dst)
-            else:
-                out = layer(out)
-        return out
-
     def successors(self, ctx: SearchContext, state: torch.Tensor, actions: torch.Tensor, reuse: bool = False) -> torch.Tensor:
         """Next states for every (state, action) pair: ``state [..., L]``, ``actions [..., k]`` -> ``[..., k, L]``.
 
@@ -394,16 +316,10 @@ class LatentSearch:
         if not self.uses_dynamics:
             return state.unsqueeze(-2).expand(*actions.shape, state.shape[-1])
         fd = self.ddn.forward_dynamics
-        if ctx.action_table is None:  # a forward dynamics this module cannot factorise: the plain call
+        if ctx.dynamics_table is None:  # T's plain call
             expanded = state.unsqueeze(-2).expand(*actions.shape, state.shape[-1])
             return fd(expanded, self.ddn.embed(actions)).mean
-        latent = self.ddn.latent_dim
-        out = self._layers(ctx, state, actions, fd.net[1:], reuse)
-        out = out.view(*actions.shape, -1)
-        mean = out[..., :latent] if fd.learned_variance else out
-        if fd.residual:
-            mean = mean + state.unsqueeze(-2)
-        return mean
+        return fd.successors(ctx.dynamics_table, state, actions, ctx.scratch if reuse else None)
 
     def expand(self, ctx: SearchContext, state: torch.Tensor, actions: torch.Tensor, goal: torch.Tensor, cum_log_prior: torch.Tensor,
                distance_weight: float = 1.0):
@@ -412,39 +328,17 @@ class LatentSearch:
         ``state [..., L]``, ``actions [..., k]``, ``goal`` broadcastable to ``[..., k, L]``, ``cum_log_prior
         [..., k]``. Returns ``(values [..., k, L], scores [..., k], goal_relative)``: the successors are
         ``values + goal`` if ``goal_relative`` else ``values``. Same results as :meth:`successors` then
-        :meth:`score`, but for a factorised T ending in a linear layer ``x' = W r + b`` the offset
-        ``b - x_g`` is added to ``W r`` in place, so the candidates' states are never written twice
-        (and a learned variance is not computed). The values are overwritten by the next call.
+        :meth:`score`, but T's ``goal_offsets`` kernel writes ``x' - x_g`` directly where it can, so the
+        candidates' states are never written twice. The values are overwritten by the next call.
         """
-        fd = self.ddn.forward_dynamics
-        net = None if fd is None else fd.net
-        if (
-            self.mode == "no_t"
-            or ctx.action_table is None
-            or len(net) < 2
-            or type(net[-1]) is not nn.Linear
-        ):
+        if self.mode == "no_t" or ctx.dynamics_table is None:
             states = self.successors(ctx, state, actions, reuse=True)
             return states, self.score(states, goal, cum_log_prior, ctx, distance_weight), False
-        latent = self.ddn.latent_dim
-        last = net[-1]
-        out = self._layers(ctx, state, actions, net[1:-1], reuse=True)
-        offset = -goal if last.bias is None else last.bias[:latent] - goal
-        if fd.residual:
-            offset = offset + state.unsqueeze(-2)
-        values = torch.mm(out, last.weight[:latent].t(), out=ctx.buffer("T_last", (out.shape[0], latent), state))
-        values = values.view(*actions.shape, latent).add_(offset)  # x' - x_g
-        scores = self._combine(torch.linalg.vector_norm(values, dim=-1).square_(), cum_log_prior, distance_weight)
-        return values, scores, True
-
-    def _combine(self, sq_distance: torch.Tensor, cum_log_prior: torch.Tensor, distance_weight: float) -> torch.Tensor:
-        """``-w · sq_distance + λ · Σ log P`` (``sq_distance`` is overwritten)."""
-        if distance_weight == 0.0:
-            return self.prior_weight * cum_log_prior
-        score = sq_distance.mul_(-distance_weight)
-        if self.prior_weight != 0.0:
-            score = score + self.prior_weight * cum_log_prior
-        return score
+        values, goal_relative = self.ddn.forward_dynamics.goal_offsets(ctx.dynamics_table, state, actions, goal, ctx.scratch)
+        if not goal_relative:
+            return values, self.score(values, goal, cum_log_prior, ctx, distance_weight), False
+        sq = torch.linalg.vector_norm(values, dim=-1).square_()
+        return values, plan_score(sq, cum_log_prior, distance_weight, self.prior_weight, inplace=True), True
 
     def score(self, state: torch.Tensor, goal: torch.Tensor, cum_log_prior: torch.Tensor, ctx: SearchContext | None = None,
               distance_weight: float = 1.0) -> torch.Tensor:
@@ -461,4 +355,4 @@ class LatentSearch:
             shape = torch.broadcast_shapes(state.shape, goal.shape)
             diff = torch.sub(state, goal, out=ctx.buffer("difference", tuple(shape), state))
             sq = torch.linalg.vector_norm(diff, dim=-1).square_()
-        return self._combine(sq, cum_log_prior, distance_weight)
+        return plan_score(sq, cum_log_prior, distance_weight, self.prior_weight, inplace=True)
