@@ -7,7 +7,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 
-from ddn_rl.envs import recurrent_state_primer
+from ddn_rl.envs import recurrent_state_primer, squared_distance
 from ddn_rl.modules import DDNConfig, DualDynamicsNetwork
 from ddn_rl.planners import BeamPlanner, LatentSearch, PlanningInputError, QueuePlanner, build_planner
 
@@ -264,6 +264,26 @@ def test_mpc_rollout_follows_the_plan():
     carried = penv.rollout(T, planner, tensordict=start, auto_reset=False)
     assert torch.equal(carried["action"], plan["plan"])
     assert not torch.equal(carried["recurrent_state"][:, 1], torch.zeros_like(carried["recurrent_state"][:, 1]))
+
+
+def test_env_reward_is_the_planners_plan_score():
+    # one definition of the score: the env's reward after the last step is the plan's distance score
+    from torchrl.envs.utils import step_mdp
+
+    ddn, td = make_ddn(), queries(4)
+    planner = BeamPlanner(ddn, T, beam_width=5)
+    plan = planner.plan(td.clone())
+    env = planner.env
+    state = env.reset(td.clone())
+    for t in range(T):
+        state["action"] = plan["plan"][:, t]
+        state = env.step(state)
+        reward = state["next", "reward"][:, 0]
+        state = step_mdp(state)
+    assert torch.allclose(reward, plan["plan_score"], atol=1e-5)
+    search = LatentSearch(ddn)
+    x, goal, cum = torch.randn(3, 5, L), torch.randn(3, 1, L), torch.randn(3, 5)
+    assert torch.equal(search.score(x, goal, cum), env.reward_from_distance(squared_distance(x, goal)))
 
 
 @pytest.mark.parametrize("cls", [BeamPlanner, QueuePlanner])

@@ -91,6 +91,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
+from ddn_rl.envs.score import plan_score
 from ddn_rl.envs.sources import NormalQueries, as_query_source
 
 __all__ = [
@@ -262,12 +263,17 @@ class LatentPlanningEnv(ModelBasedEnvBase):
 
     # tensor-level pieces, shared with the planners ---------------------------------------------
     def reward_from_distance(self, sq_dist: torch.Tensor) -> torch.Tensor:
-        """The configured reward for squared distances ``||x - x_g||²`` (any shape)."""
-        if self.reward_type == "neg_sq_dist":
-            return -sq_dist
+        """The configured reward for squared distances ``||x - x_g||²`` (any shape).
+
+        ``neg_sq_dist`` is the planners' plan score (:func:`~ddn_rl.envs.score.plan_score`, ``w = 1``,
+        ``λ = 0``) of the partial plan after the step; ``success_bonus`` adds its bonus to that score.
+        """
         if self.reward_type == "neg_dist":
             return -sq_dist.clamp_min(0).sqrt()
-        return -sq_dist + self.success_bonus * (sq_dist < self.success_threshold).to(sq_dist.dtype)
+        score = plan_score(sq_dist)
+        if self.reward_type == "neg_sq_dist":
+            return score
+        return score + self.success_bonus * (sq_dist < self.success_threshold).to(sq_dist.dtype)
 
     def action_ids(self, action: torch.Tensor) -> torch.Tensor:
         """The action ids ``[...]`` of actions of this env's ``action_mode`` (the argmax of a vector action).
