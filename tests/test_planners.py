@@ -286,6 +286,34 @@ def test_env_reward_is_the_planners_plan_score():
     assert torch.equal(search.score(x, goal, cum), env.reward_from_distance(squared_distance(x, goal)))
 
 
+def test_one_planner_plans_from_several_threads_at_once():
+    # the planners keep no per-call state: concurrent calls on one instance give the sequential results
+    from concurrent.futures import ThreadPoolExecutor
+
+    ddn = make_ddn(num_actions=6)
+    beam = BeamPlanner(ddn, T, beam_width=5, chunk_size=2, workers=2)  # threaded blocks inside each call too
+    queue = QueuePlanner(ddn, T, beam_width=5)
+    penv = TransformedEnv(beam.env, recurrent_state_primer(ddn.action_prior_module()))
+    starts = [penv.reset(beam.env.encode_queries(queries(5, seed=s))) for s in range(6)]
+    threads = torch.get_num_threads()
+
+    def work(i):
+        td = starts[i]
+        mpc = beam(td.clone())  # MPC step: the action and P's state after it travel in the output
+        return beam.plan(td.clone()), queue.plan(td.clone()), mpc["action"], mpc["next", "recurrent_state"]
+
+    sequential = [work(i) for i in range(len(starts))]
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        concurrent = list(pool.map(work, [i for _ in range(3) for i in range(len(starts))]))
+    assert torch.get_num_threads() == threads  # restored once the last concurrent search ended
+    for j, (b, q, action, hidden) in enumerate(concurrent):
+        rb, rq, raction, rhidden = sequential[j % len(starts)]
+        assert torch.equal(b["plans"], rb["plans"]) and torch.equal(q["plans"], rq["plans"])
+        assert torch.allclose(b["plans_score"], rb["plans_score"]) and torch.allclose(q["plans_score"], rq["plans_score"])
+        assert torch.equal(action, raction) and torch.allclose(hidden, rhidden)
+    assert not hasattr(beam, "_root_hidden")
+
+
 @pytest.mark.parametrize("cls", [BeamPlanner, QueuePlanner])
 def test_mpc_rollout_with_default_planner(cls):
     ddn = make_ddn(num_actions=9)

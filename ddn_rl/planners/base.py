@@ -14,9 +14,17 @@ is used, ``plan_log_prob``. ``forward(td)`` is receding-horizon MPC: it plans ov
 the env's horizon (``horizon - step_count``) and returns the first action; when ``td`` carries P's
 ``recurrent_state`` (an env with :func:`~ddn_rl.envs.recurrent_state_primer`) the search continues
 from it and P's state after the committed step is written to ``("next", "recurrent_state")``.
+
+A planner keeps no per-call state: what one call computes travels in its return values and the
+tensordict, so one planner may plan from several threads at once (tests). Changes of torch's
+intra-op thread count for a search (:func:`intra_op_threads`) are counted across threads, and the
+setting is restored when the last concurrent search ends.
 """
 
 from __future__ import annotations
+
+import contextlib
+import threading
 
 import torch
 from tensordict import TensorDictBase
@@ -25,7 +33,35 @@ from torchrl.modules.planners import MPCPlannerBase
 from ddn_rl.envs.latent import LatentPlanningEnv
 from ddn_rl.planners.search import EXPANSIONS, LatentSearch, PlanningInputError, SearchStart, positive_int
 
-__all__ = ["LatentMPCPlanner"]
+__all__ = ["LatentMPCPlanner", "intra_op_threads"]
+
+_threads_lock = threading.Lock()
+_threads_state = {"depth": 0, "saved": None}
+
+
+@contextlib.contextmanager
+def intra_op_threads(count: int | None):
+    """Run the block with ``torch.set_num_threads(count)`` (``None``: unchanged), then restore torch's setting.
+
+    Safe when searches on several threads overlap: the setting before the first of them is restored
+    when the last one ends (a plain save/restore per call would let an inner call "restore" an outer
+    call's temporary value for good).
+    """
+    if count is None:
+        yield
+        return
+    with _threads_lock:
+        if _threads_state["depth"] == 0:
+            _threads_state["saved"] = torch.get_num_threads()
+        _threads_state["depth"] += 1
+        torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        with _threads_lock:
+            _threads_state["depth"] -= 1
+            if _threads_state["depth"] == 0:
+                torch.set_num_threads(_threads_state["saved"])
 
 
 class LatentMPCPlanner(MPCPlannerBase):
@@ -56,7 +92,6 @@ class LatentMPCPlanner(MPCPlannerBase):
         self.beam_width = beam_width
         self.expand_k = min(expand_k, ddn.num_actions)
         self.expansion = expansion
-        self._root_hidden = None
 
     @property
     def ddn(self):
@@ -107,8 +142,11 @@ class LatentMPCPlanner(MPCPlannerBase):
             td.set(key, value.reshape(*shape, *value.shape[1:]))
         return td
 
-    def planning(self, td: TensorDictBase) -> torch.Tensor:
-        """MPC step: plan over the steps left to the env's horizon; return the first action."""
+    def plan_first_action(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """MPC step: plan over the steps left to the env's horizon; ``(first action [*B], P's state after it or None)``.
+
+        The recurrent state is ``[*B, layers, H]`` (P's state after the committed first step), None without P.
+        """
         remaining = self.horizon
         steps = td.get("step_count", None)
         if steps is not None and steps.numel():
@@ -119,13 +157,21 @@ class LatentMPCPlanner(MPCPlannerBase):
         with torch.no_grad():
             start = self.search.start(td)
             result = self._search(start, remaining)
-        self._root_hidden = result["root_hidden"]
-        return result["plans"][:, 0, 0].reshape(start.batch_shape)
+        shape = start.batch_shape
+        hidden = result["root_hidden"]
+        action = result["plans"][:, 0, 0].reshape(shape)
+        return action, None if hidden is None else hidden.reshape(*shape, *hidden.shape[1:])
+
+    def planning(self, td: TensorDictBase) -> torch.Tensor:
+        """``MPCPlannerBase``'s contract: the first action of a plan over the steps left (:meth:`plan_first_action`)."""
+        return self.plan_first_action(td)[0]
 
     def forward(self, tensordict: TensorDictBase, tensordict_out: TensorDictBase | None = None, **kwargs):
-        self._root_hidden = None
-        out = super().forward(tensordict, tensordict_out, **kwargs)
-        hidden, self._root_hidden = self._root_hidden, None
+        """Write the MPC action (and, with ``recurrent_state`` in ``tensordict``, P's next state) into the output."""
+        if "params" in kwargs or "vmap" in kwargs:
+            raise ValueError("MPCPlannerBase does not currently support functional programming.")
+        action, hidden = self.plan_first_action(tensordict)
+        out = self._write_to_tensordict(tensordict, (self.action_spec.project(action),), tensordict_out)
         if hidden is not None and "recurrent_state" in tensordict.keys():
-            out.set(("next", "recurrent_state"), hidden.reshape(*tensordict.batch_size, *hidden.shape[1:]))
+            out.set(("next", "recurrent_state"), hidden)
         return out

@@ -41,7 +41,7 @@ from concurrent.futures import ThreadPoolExecutor
 import torch
 
 from ddn_rl.modules.dynamics import ScratchMemory
-from ddn_rl.planners.base import LatentMPCPlanner
+from ddn_rl.planners.base import LatentMPCPlanner, intra_op_threads
 from ddn_rl.planners.search import PlanningInputError, SearchStart, positive_int
 
 __all__ = ["BeamPlanner", "CPU_CHUNK_SIZE", "CUDA_CHUNK_SIZE"]
@@ -131,7 +131,7 @@ class BeamPlanner(LatentMPCPlanner):
 
         Blocks are independent, so this gives the same results as the sequential loop; on a few CPU
         cores it is faster (and less hurt by other processes) than splitting every op of one block
-        over the cores. ``torch.set_num_threads`` is set to 1 for the call and restored after it.
+        over the cores. torch's intra-op threads are 1 for the call (:func:`~ddn_rl.planners.base.intra_op_threads`).
         """
         local = threading.local()
         grad = torch.is_grad_enabled()
@@ -143,13 +143,8 @@ class BeamPlanner(LatentMPCPlanner):
             with torch.set_grad_enabled(grad):
                 return self._search_block(own, block, horizon)
 
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
-            with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="beam-planner") as pool:
-                return list(pool.map(run, blocks))
-        finally:
-            torch.set_num_threads(threads)
+        with intra_op_threads(1), ThreadPoolExecutor(max_workers=workers, thread_name_prefix="beam-planner") as pool:
+            return list(pool.map(run, blocks))
 
     def _search_block(self, ctx, start: SearchStart, horizon: int) -> dict:
         search = self.search

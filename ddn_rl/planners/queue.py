@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import torch
 
 from ddn_rl.envs.latent import squared_distance
-from ddn_rl.planners.base import LatentMPCPlanner
+from ddn_rl.planners.base import LatentMPCPlanner, intra_op_threads
 from ddn_rl.planners.search import PlanningInputError, SearchStart, positive_int
 
 __all__ = ["QueuePlanner"]
@@ -107,13 +107,8 @@ class QueuePlanner(LatentMPCPlanner):
 
     def _search(self, start: SearchStart, horizon: int) -> dict:
         ctx = self.search.context()
-        threads = torch.get_num_threads()
-        if self.threads is not None and start.state.device.type == "cpu":
-            torch.set_num_threads(self.threads)
-        try:
+        with intra_op_threads(self.threads if start.state.device.type == "cpu" else None):
             results = [self._search_one(ctx, start, i, horizon) for i in range(start.state.shape[0])]
-        finally:
-            torch.set_num_threads(threads)
         count = min(len(r[0]) for r in results)
         plans, states, scores, log_probs, roots = [], [], [], [], []
         for finished, root_hidden in results:
