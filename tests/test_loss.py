@@ -140,7 +140,8 @@ def test_without_t_prior_reads_the_start_state_at_every_step():
     changed["observation"][:, 1:] += 5.0
     changed["next", "observation"][:, :-1] += 5.0  # every intermediate observation (the goal stays)
     assert torch.allclose(loss(changed)["loss_action_prior"], out["loss_action_prior"])
-    assert loss.out_keys == ["loss_action_prior", "loss_action_reconstruction"]
+    assert loss.loss_keys() == ["loss_action_prior", "loss_action_reconstruction"]
+    assert sorted(loss.out_keys) == sorted(out.keys())  # every entry it writes, the diagnostics included
 
 
 def test_without_p_is_world_model_plus_reconstruction():
@@ -306,6 +307,26 @@ def test_prior_head_decoder_is_p_predicting_a_latent_action_decoded_by_h():
     assert grad_norm(out["loss_action_prior"], ddn.action_decoder.parameters()) > 0  # P's CE trains h too
     with pytest.raises(ValueError, match="model.prior_head"):
         make_ddn(prior_head="mlp")
+
+
+def test_select_out_keys_and_keyword_calls_as_in_torchrl_losses():
+    ddn, batch = make_ddn(), make_batch()
+    loss = DDNLoss(ddn)
+    full = loss(batch)
+    assert loss.out_keys[:3] == loss.loss_keys() and sorted(loss.out_keys) == sorted(full.keys())
+    assert loss.select_out_keys("loss_world_model", "loss_action_prior") is loss
+    assert list(loss(batch).keys()) == ["loss_world_model", "loss_action_prior"]
+    kwargs = dict(observation=batch["observation"], next_observation=batch["next", "observation"],
+                  goal_observation=batch["goal_observation"], action=batch["action"], prev_action=batch["prev_action"])
+    world, prior = loss(**kwargs)  # keyword call: the selected entries, in the selected order
+    assert torch.allclose(world, full["loss_world_model"]) and torch.allclose(prior, full["loss_action_prior"])
+    loss.reset_out_keys()
+    assert loss.out_keys == loss.out_keys_source and sorted(loss(batch).keys()) == sorted(full.keys())
+    single = loss.select_out_keys("loss_action_reconstruction")(**kwargs)  # one key: the tensor itself
+    assert torch.is_tensor(single) and torch.allclose(single, full["loss_action_reconstruction"])
+    single.backward()
+    with pytest.raises(ValueError, match="loss_rollout"):
+        DDNLoss(ddn).select_out_keys("loss_rollout")  # not an entry of this configuration
 
 
 def test_a_users_own_t_and_p_as_tensordict_modules_plug_into_the_loss():

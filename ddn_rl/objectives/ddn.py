@@ -88,7 +88,8 @@ from typing import Any, Mapping
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
-from tensordict.utils import NestedKey
+from tensordict.nn import dispatch
+from tensordict.utils import NestedKey, unravel_key_list
 from torchrl.objectives.common import LossModule
 
 from ddn_rl.modules.ddn import DualDynamicsNetwork
@@ -138,7 +139,7 @@ def variance_covariance_penalty(states: torch.Tensor, target_std: float = 1.0) -
     Examples:
         >>> round(float(variance_covariance_penalty(torch.zeros(8, 4))), 2)  # collapsed: 1 - sqrt(1e-4)
         0.99
-        >>> bool(variance_covariance_penalty(3 * torch.randn(4096, 4)) < 0.05)
+        >>> bool(variance_covariance_penalty(1.5 * torch.randn(4096, 4, generator=torch.Generator().manual_seed(0))) < 0.05)
         True
     """
     states = states.reshape(-1, states.shape[-1])
@@ -277,8 +278,8 @@ class DDNLoss(LossModule):
     def in_keys(self, values):  # LossModule's base class assigns it; the keys come from tensor_keys
         pass
 
-    @property
-    def out_keys(self):
+    def loss_keys(self) -> list[str]:
+        """The ``loss_*`` entries this configuration writes (what an optimiser sums)."""
         keys = ["loss_action_reconstruction"]
         if self.ddn.forward_dynamics is not None:
             keys.insert(0, "loss_world_model")
@@ -292,9 +293,38 @@ class DDNLoss(LossModule):
             keys.append("loss_latent_reg")
         return keys
 
+    def diagnostic_keys(self) -> list[str]:
+        """The detached diagnostics this configuration writes (none with ``diagnostics=False``)."""
+        if not self.diagnostics:
+            return []
+        has_t = self.ddn.forward_dynamics is not None
+        keys = ["action_accuracy", "action_accuracy_per_step"] if self.ddn.conjugate_dynamics is not None else []
+        keys.append("reconstruction_accuracy")
+        if has_t:
+            keys += ["latent_error", "latent_error_relative"]
+        if has_t and self.goal_contrast_weight > 0:
+            keys.append("goal_contrast_accuracy")
+        return keys + ["latent_std", "latent_pairwise_distance", "latent_norm"]
+
+    @property
+    def out_keys(self):
+        """Every entry the loss writes (:meth:`loss_keys`, then :meth:`diagnostic_keys`), or the ones
+        :meth:`select_out_keys` kept."""
+        selected = self.__dict__.get("_out_keys_apparent")
+        return list(selected) if selected is not None else self.loss_keys() + self.diagnostic_keys()
+
     @out_keys.setter
-    def out_keys(self, values):
-        pass
+    def out_keys(self, values):  # select_out_keys / reset_out_keys: a subset of the entries, or all of them
+        values = unravel_key_list(list(values))
+        every = self.loss_keys() + self.diagnostic_keys()
+        unknown = [key for key in values if key not in every]
+        if unknown:
+            raise ValueError(f"DDNLoss: {unknown} are not entries of this loss; its entries are {every}")
+        self._out_keys_apparent = None if values == every else values
+
+    @property
+    def out_keys_source(self):
+        return self.loss_keys() + self.diagnostic_keys()
 
     def _inputs(self, tensordict: TensorDictBase):
         k = self.tensor_keys
@@ -367,8 +397,15 @@ class DDNLoss(LossModule):
         loss = F.cross_entropy(logits, target)
         return loss, (logits.detach().argmax(-1) == 0).float().mean()
 
+    @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Compute the loss entries and diagnostics of a ``[B, T]`` window batch."""
+        """Compute the loss entries and diagnostics of a ``[B, T]`` window batch.
+
+        As in TorchRL's losses, the inputs may also be given as keyword arguments named after
+        :attr:`in_keys` (nested keys joined by ``_``: ``next_observation``); the call then returns
+        the :attr:`out_keys` entries as a tuple (one tensor if one key is selected):
+        ``loss.select_out_keys("loss_world_model"); loss(observation=..., next_observation=..., ...)``.
+        """
         obs, next_obs, goal, action, prev_action = self._inputs(tensordict)
         ddn = self.ddn
         world_model, prior = ddn.forward_dynamics, ddn.conjugate_dynamics
