@@ -152,6 +152,7 @@ def trained(tmp_path_factory):
     return base / "run", base / "cache"
 
 
+@pytest.mark.slow  # needs the recipe-trained run (a subprocess)
 @pytest.mark.parametrize(
     "overrides, match",
     [
@@ -171,6 +172,7 @@ def test_train_recipe_refuses_bad_optim_values_before_training(trained, tmp_path
     assert not (tmp_path / "checkpoints").exists()
 
 
+@pytest.mark.slow  # needs the recipe-trained run (a subprocess)
 def test_resume_with_another_batch_size_is_refused(trained, tmp_path, monkeypatch):
     run_dir, cache = trained
     monkeypatch.chdir(tmp_path)
@@ -188,6 +190,7 @@ def evaluate(trained, tmp_path, monkeypatch, *overrides):
                                                "walkthrough=false", *overrides))
 
 
+@pytest.mark.slow  # needs the recipe-trained run (a subprocess)
 def test_evaluate_refuses_bad_values_and_bad_checkpoints_in_one_line(trained, tmp_path, monkeypatch):
     run_dir, _ = trained
     with pytest.raises(ValueError, match=r"examples: must be an integer >= 0, got -1"):
@@ -213,6 +216,7 @@ def test_evaluate_refuses_bad_values_and_bad_checkpoints_in_one_line(trained, tm
     one_line(err.value)
 
 
+@pytest.mark.slow  # needs the recipe-trained run (a subprocess)
 def test_evaluate_refuses_a_checkpoint_away_from_its_run_unless_told(trained, tmp_path, monkeypatch):
     run_dir, _ = trained
     loose = tmp_path / "elsewhere" / "model.pt"
@@ -227,6 +231,7 @@ def test_evaluate_refuses_a_checkpoint_away_from_its_run_unless_told(trained, tm
     assert json.loads(Path(path).read_text())["planning"]["num_windows"] > 0
 
 
+@pytest.mark.slow  # needs the recipe-trained run (a subprocess)
 def test_evaluate_refuses_a_run_whose_config_is_another_runs(trained, tmp_path, monkeypatch):
     run_dir, _ = trained
     other = tmp_path / "other"
@@ -241,6 +246,7 @@ def test_evaluate_refuses_a_run_whose_config_is_another_runs(trained, tmp_path, 
         evaluate(trained, tmp_path, monkeypatch, f"checkpoint={other}")
 
 
+@pytest.mark.slow  # recipe subprocess run
 def test_curate_recipe_reports_bad_input_in_one_line(tmp_path):
     release = write_toy_release(tmp_path / "release", num_tasks=2, videos_per_task=3, seed=0)
     tasks = release / "crosstask_release" / "tasks_primary.txt"
@@ -256,6 +262,7 @@ def test_curate_recipe_reports_bad_input_in_one_line(tmp_path):
     assert "Traceback" not in proc.stderr + proc.stdout
 
 
+@pytest.mark.slow  # needs the recipe-trained run (a subprocess)
 def test_the_evaluate_wrapper_exits_2_with_one_line(trained, tmp_path):
     text = tmp_path / "notes.pt"
     text.write_text("not a checkpoint\n")

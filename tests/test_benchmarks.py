@@ -8,7 +8,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.slow  # benchmark smoke runs (subprocesses)
 
 
 def run(script: str, *args: str, tmp_path: Path):

@@ -125,6 +125,7 @@ def _kill_while_copying_best(run_dir: str) -> None:
     train_system(system, train, val, OPTIM, run_dir, progress=False, seed=3)
 
 
+@pytest.mark.slow  # a training in a killed subprocess
 def test_a_kill_while_copying_the_best_is_detected_and_repaired_on_resume(tmp_path):
     run_dir = tmp_path / "run"
     code = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import test_checkpoint_integrity as t; "

@@ -47,6 +47,7 @@ def test_real_preset_needs_a_features_root(monkeypatch, tmp_path):
     assert CurationConfig.from_mapping(_compose(["data=real"]).data).features_root == str(tmp_path)
 
 
+@pytest.mark.slow  # recipe subprocess runs
 def test_curate_recipe_prints_the_report_and_reuses_the_cache(tmp_path):
     release = write_toy_release(tmp_path / "release", num_tasks=2, videos_per_task=6, seed=2)
     cmd = [sys.executable, str(REPO / "recipes" / "curate.py"), f"data.annotations_root={release}",

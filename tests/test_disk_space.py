@@ -71,6 +71,7 @@ def _limit_file_size():  # a real write failure without root: files beyond 1 MiB
     resource.setrlimit(resource.RLIMIT_FSIZE, (1 << 20, 1 << 20))
 
 
+@pytest.mark.slow  # recipe subprocess run
 def test_the_curate_recipe_reports_a_failed_write_in_one_line(tmp_path):
     cache = tmp_path / "cache"
     cmd = [sys.executable, str(ROOT / "recipes" / "curate.py"), "data.max_videos=40", "progress=false",

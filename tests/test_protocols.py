@@ -127,6 +127,7 @@ def test_describe_protocol_names_every_choice():
     assert "max_videos=40" in describe_protocol(CurationConfig(max_videos=40))["split"]
 
 
+@pytest.mark.slow  # recipe subprocess runs
 @pytest.mark.parametrize("preset, horizon, expected", [("pdpp", 3, "test=4619, train+val=11024"),
                                                        ("schema", 3, "test=2030, train+val=12293")])
 def test_curate_recipe_counts_without_rendering(tmp_path, preset, horizon, expected):

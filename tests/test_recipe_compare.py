@@ -30,6 +30,7 @@ def smoke_run(tmp_path_factory, cache_root):
     return run_dir, proc
 
 
+@pytest.mark.slow  # recipe subprocess runs
 def test_smoke_comparison_writes_both_tables(smoke_run):
     run_dir, proc = smoke_run
     text = (run_dir / "tables.md").read_text()
@@ -47,6 +48,7 @@ def test_smoke_comparison_writes_both_tables(smoke_run):
     assert "wrote" in proc.stdout
 
 
+@pytest.mark.slow  # recipe subprocess runs
 def test_smoke_results_json_has_every_run_and_number(smoke_run):
     run_dir, _ = smoke_run
     results = json.loads((run_dir / "results.json").read_text())
@@ -116,6 +118,7 @@ def test_a_system_in_the_wrong_table_is_refused(recipe, cache_root, tmp_path):
         recipe.model_config(cfg, "no_such_system", 0)
 
 
+@pytest.mark.slow  # recipe subprocess runs
 def test_reuse_runs_evaluates_kept_checkpoints_instead_of_retraining(tmp_path, cache_root):
     """reuse_runs=[dir]: the (T, seed, system) checkpoints kept by an earlier run are planned again, not retrained."""
     first, second = tmp_path / "first", tmp_path / "second"

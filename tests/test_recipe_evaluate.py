@@ -12,6 +12,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 TINY_DATA = ["data.max_videos=40", "progress=false"]
 
+pytestmark = pytest.mark.slow  # every test evaluates a recipe-trained run (subprocesses)
+
 
 def run(script: str, *overrides: str, timeout=300):
     cmd = [sys.executable, str(ROOT / "recipes" / script), *overrides]

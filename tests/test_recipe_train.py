@@ -37,6 +37,7 @@ def smoke_run(tmp_path_factory, cache_root):
     return run_dir, proc
 
 
+@pytest.mark.slow  # recipe subprocess runs
 def test_smoke_run_writes_results_and_checkpoints(smoke_run):
     run_dir, proc = smoke_run
     results = json.loads((run_dir / "results.json").read_text())
@@ -67,6 +68,7 @@ def compose(*overrides: str):
         return hydra_compose(config_name="train", overrides=[*TINY, "logger=none", *overrides])
 
 
+@pytest.mark.slow  # recipe subprocess runs
 def test_resume_continues_and_mismatches_are_refused(recipe, smoke_run, cache_root, tmp_path, monkeypatch):
     run_dir, _ = smoke_run
     monkeypatch.chdir(tmp_path)
@@ -108,6 +110,7 @@ def test_bad_config_values_are_named_and_leave_no_results(recipe, cache_root, tm
     assert not (tmp_path / "results.json").exists()
 
 
+@pytest.mark.slow  # recipe subprocess runs
 def test_unknown_top_level_key_is_rejected_by_hydra(tmp_path, cache_root):
     proc = run_recipe(tmp_path / "run", cache_root, "epoch=3")
     assert proc.returncode != 0 and "epoch" in proc.stderr

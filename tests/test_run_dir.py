@@ -88,6 +88,7 @@ def run_train(*overrides, timeout=240):
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
 
 
+@pytest.mark.slow  # two recipe subprocess runs
 def test_the_recipe_refuses_a_shared_directory_before_hydra_writes_into_it(tmp_path):
     run_dir, cache = tmp_path / "run", tmp_path / "cache"
     first = run_train(f"hydra.run.dir={run_dir}", f"data.cache_root={cache}", "seed=1")

@@ -91,6 +91,7 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
+@pytest.mark.slow  # two trainings, one in a killed subprocess
 def test_killed_and_resumed_run_ends_with_the_same_weights(tmp_path, one_thread):
     straight, train, val = make_run()
     train_system(straight, train, val, OPTIM, tmp_path / "straight", progress=False, seed=3)

@@ -7,9 +7,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 OBS, A, T = 10, 5, 3
+pytestmark = pytest.mark.slow  # two torch.distributed ranks (subprocesses)
 
 
 def _worker(out_dir: str) -> None:
