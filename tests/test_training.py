@@ -264,3 +264,24 @@ def test_validation_queries_carry_the_start_frames_like_evaluation():
     evaluate_windows(system, Windows(), with_loss=False)
     collect_plans(system, Windows())
     assert system.seen == [(4, 5, 3), (4, 5, 3)]
+
+
+def test_validation_is_the_evaluation_pass(monkeypatch):
+    # one evaluation path: the training loop's validation plans the windows with evaluation.collect_plans
+    import ddn_rl.evaluation.evaluate as evaluation
+    from ddn_rl.metrics import planning_metrics
+    from ddn_rl.systems import build_system
+    from ddn_rl.training.loop import evaluate_windows
+    from ddn_rl.training.synthetic import SyntheticWindows
+
+    data = SyntheticWindows(num_windows=20, horizon=2, obs_dim=6, num_actions=4, split="val", batch_size=8)
+    torch.manual_seed(0)
+    system = build_system("ddn", obs_dim=6, num_actions=4, horizon=2, config={"latent_dim": 8, "hidden_dim": 8, "prior_hidden": 8})
+    calls = []
+    original = evaluation.collect_plans
+    monkeypatch.setattr(evaluation, "collect_plans", lambda *a, **k: calls.append(k) or original(*a, **k))
+    metrics = evaluate_windows(system, data, batch_size=8)
+    assert len(calls) == 1 and calls[0]["on_batch"] is not None  # the loss is added up in the same pass
+    outcome = original(system, data, batch_size=8)
+    assert {k: metrics[k] for k in planning_metrics(outcome.pred, outcome.gt)} == planning_metrics(outcome.pred, outcome.gt)
+    assert metrics["windows"] == 20 and metrics["loss"] > 0 and system.training

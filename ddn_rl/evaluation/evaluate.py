@@ -28,6 +28,7 @@ Examples:
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,8 +48,8 @@ from ddn_rl.metrics.walkthrough import hamming_distance, pairwise_accuracy, walk
 class PlanningOutcome:
     """Ground truth and plans of every window, in the dataset's window order."""
 
-    window: np.ndarray  # [N] window ids
-    task: np.ndarray  # [N]
+    window: np.ndarray | None  # [N] window ids (None: the batches carry no ``window``)
+    task: np.ndarray | None  # [N] (None: no ``task``)
     gt: np.ndarray  # [N, T]
     pred: np.ndarray  # [N, T]
     video: np.ndarray | None = None  # [N] the window's video (its ``episode``: index in the release); None if absent
@@ -56,15 +57,44 @@ class PlanningOutcome:
     plans_score: np.ndarray | None = None  # [N, K] their scores (higher is better)
 
 
-@torch.no_grad()
-def collect_plans(system, dataset, batch_size: int = 1024, device=None, extra_keys=()) -> PlanningOutcome:
-    """Plan every window of ``dataset`` once and return ground truth and plans."""
-    windows, tasks, gts, preds, videos, top, top_score = [], [], [], [], [], [], []
+@contextlib.contextmanager
+def _evaluating(system):
+    """``system`` in eval mode and without gradients for the block; its training mode restored after it."""
     was_training = getattr(system, "training", False)
     if hasattr(system, "eval"):
         system.eval()
     try:
-        for batch in dataset.iter_windows(batch_size):
+        with torch.no_grad():
+            yield
+    finally:
+        if was_training:
+            system.train()
+
+
+def _windows(dataset, batch_size: int, shard):
+    """The dataset's window batches (of ``shard=(rank, world_size)``: that rank's contiguous block)."""
+    return dataset.iter_windows(batch_size) if shard is None else dataset.iter_windows(batch_size, shard=shard)
+
+
+def _first_step(batches: list, count: int):
+    """The collected ``batch[key][:, 0]`` of a key, concatenated (None unless every one of the ``count`` batches had it)."""
+    return torch.cat(batches).numpy() if batches and len(batches) == count else None
+
+
+def collect_plans(system, dataset, batch_size: int = 1024, device=None, extra_keys=(), shard=None, on_batch=None) -> PlanningOutcome:
+    """Plan every window of ``dataset`` once and return ground truth and plans.
+
+    The one planning pass over a split: the recipes' evaluation and the training loop's validation
+    both use it. ``shard=(rank, world_size)`` plans only that rank's block of windows (the caller
+    gathers the ranks' outcomes; an empty block gives an empty outcome). ``on_batch(batch)`` is
+    called with each window batch just before it is planned, in eval mode and without gradients (the
+    validation adds up the loss there).
+    """
+    windows, tasks, gts, preds, videos, top, top_score = [], [], [], [], [], [], []
+    with _evaluating(system):
+        for batch in _windows(dataset, batch_size, shard):
+            if on_batch is not None:
+                on_batch(batch)
             td = planning_query(batch, extra_keys)
             if device is not None:
                 td = td.to(device)
@@ -79,21 +109,20 @@ def collect_plans(system, dataset, batch_size: int = 1024, device=None, extra_ke
                 )
             preds.append(plan.long())
             gts.append(batch["action"].long())
-            windows.append(batch["window"][:, 0])
-            tasks.append(batch["task"][:, 0])
-            if "episode" in batch.keys():
-                videos.append(batch["episode"][:, 0])
-    finally:
-        if was_training:
-            system.train()
+            for key, values in (("window", windows), ("task", tasks), ("episode", videos)):
+                if key in batch.keys():
+                    values.append(batch[key][:, 0])
     if not preds:
-        raise ValueError("the dataset has no windows to evaluate")
+        if shard is None:
+            raise ValueError("the dataset has no windows to evaluate")
+        empty = np.zeros((0, 0), dtype=np.int64)
+        return PlanningOutcome(window=None, task=None, gt=empty, pred=empty)
     cat = lambda xs: torch.cat(xs).numpy()  # noqa: E731
-    video = cat(videos) if len(videos) == len(preds) else None
     plans = plans_score = None
     if len(top) == len(preds) and len({t.shape[1] for t in top}) == 1:
         plans, plans_score = cat(top), cat(top_score)
-    return PlanningOutcome(window=cat(windows), task=cat(tasks), gt=cat(gts), pred=cat(preds), video=video,
+    return PlanningOutcome(window=_first_step(windows, len(preds)), task=_first_step(tasks, len(preds)),
+                           gt=cat(gts), pred=cat(preds), video=_first_step(videos, len(preds)),
                            plans=plans, plans_score=plans_score)
 
 
@@ -259,7 +288,30 @@ def order_shuffled_clips(system, batch, generator: torch.Generator, device=None)
     return torch.take_along_dim(sigma, perm, dim=1)
 
 
-@torch.no_grad()
+def collect_orders(system, dataset, batch_size: int = 1024, seed: int = 0, device=None, shard=None, on_batch=None):
+    """Order the shuffled clips of every window once: ``(order [N, T+1], video [N] or None)``.
+
+    Each window's middle clips are shuffled with a generator seeded by ``seed`` (the same shuffles on
+    every call) and put back by ``system.order`` (:func:`order_shuffled_clips`); ``order[i, k]`` is the
+    true index of the clip placed at position ``k``. ``shard`` and ``on_batch`` as in
+    :func:`collect_plans` (an empty shard gives ``order`` of shape ``[0, 0]``).
+    """
+    gen = torch.Generator().manual_seed(seed)
+    predicted, videos = [], []
+    with _evaluating(system):
+        for batch in _windows(dataset, batch_size, shard):
+            if on_batch is not None:
+                on_batch(batch)
+            predicted.append(order_shuffled_clips(system, batch, gen, device))
+            if "episode" in batch.keys():
+                videos.append(batch["episode"][:, 0])
+    if not predicted:
+        if shard is None:
+            raise ValueError("the dataset has no windows to evaluate")
+        return np.zeros((0, 0), dtype=np.int64), None
+    return torch.cat(predicted).numpy(), _first_step(videos, len(predicted))
+
+
 def evaluate_walkthrough(
     system, dataset, batch_size: int = 1024, seed: int = 0, confidence: float = 0.9, n_resamples: int = 1000, device=None,
     interval: str = "videos", keep_per_window: bool = False,
@@ -269,20 +321,10 @@ def evaluate_walkthrough(
 
     The system sees the clips as ``shuffled = clips[:, sigma]`` and returns ``perm`` (positions into the
     shuffled clips); the clip it puts at position k is originally ``sigma[perm[k]]``, which is scored
-    against the identity.
+    against the identity (:func:`collect_orders`).
     """
-    gen = torch.Generator().manual_seed(seed)
-    if hasattr(system, "eval"):
-        system.eval()
-    predicted, videos = [], []
-    for batch in dataset.iter_windows(batch_size):
-        predicted.append(order_shuffled_clips(system, batch, gen, device))
-        if "episode" in batch.keys():
-            videos.append(batch["episode"][:, 0])
-    if not predicted:
-        raise ValueError("the dataset has no windows to evaluate")
-    pred = torch.cat(predicted).numpy()
-    groups, method = interval_groups(torch.cat(videos).numpy() if len(videos) == len(predicted) else None, interval)
+    pred, video = collect_orders(system, dataset, batch_size, seed, device)
+    groups, method = interval_groups(video, interval)
     gt = np.broadcast_to(np.arange(pred.shape[1]), pred.shape)
     metrics = walkthrough_metrics(pred, gt)
     per_window = {

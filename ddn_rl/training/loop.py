@@ -55,7 +55,6 @@ from typing import Any, Callable, Mapping
 import torch
 
 from ddn_rl.data.curation import ConfigError
-from ddn_rl.data.queries import planning_query
 from ddn_rl.training import distributed as ddist
 from ddn_rl.training.checkpoint import (
     CheckpointError,
@@ -215,56 +214,44 @@ def make_scheduler(optimizer: torch.optim.Optimizer, cfg: Mapping[str, Any]):
 def evaluate_windows(system, data, batch_size: int = 256, with_loss: bool = True, seed: int = 0) -> dict[str, Any]:
     """Plan every window of ``data`` with ``system.plan`` and score it; add the mean loss entries.
 
-    Returns the :func:`~ddn_rl.metrics.planning_metrics` keys, ``windows``, and for trainable
-    systems ``loss`` (the sum of the mean ``loss_*`` entries) and every loss entry and diagnostic
-    averaged over windows. Under DDP the windows are split across ranks and the results gathered.
-    A system that cannot plan (``supports_planning = False``: it only orders walkthrough clips) is
-    scored on ordering instead: each window's middle clips are shuffled (seeded by ``seed``, so
-    every validation sees the same shuffles) and the
-    :func:`~ddn_rl.metrics.walkthrough_metrics` of ``system.order`` are returned.
+    The windows are planned by the evaluation's own pass (:func:`~ddn_rl.evaluation.evaluate.collect_plans`),
+    which also hands each batch to the loss. Returns the :func:`~ddn_rl.metrics.planning_metrics`
+    keys, ``windows``, and for trainable systems ``loss`` (the sum of the mean ``loss_*`` entries)
+    and every loss entry and diagnostic averaged over windows. Under DDP each rank plans its block
+    of windows and the results are gathered. A system that cannot plan (``supports_planning = False``:
+    it only orders walkthrough clips) is scored on ordering instead
+    (:func:`~ddn_rl.evaluation.evaluate.collect_orders`: each window's middle clips shuffled, seeded by
+    ``seed``, so every validation sees the same shuffles) with :func:`~ddn_rl.metrics.walkthrough_metrics`.
     """
+    import numpy as np
+
+    from ddn_rl.evaluation.evaluate import collect_orders, collect_plans
     from ddn_rl.metrics import planning_metrics, walkthrough_metrics
 
-    plans = getattr(system, "supports_planning", True)
-    if not plans:
-        from ddn_rl.evaluation.evaluate import order_shuffled_clips
-
-        shuffles = torch.Generator().manual_seed(seed)
     ctx = ddist.current_context()
+    shard = (ctx.rank, ctx.world_size) if ctx.is_distributed else None
     device = system.device
-    preds, gts = [], []
     sums: dict[str, torch.Tensor] = {}
-    count = 0
-    was_training = system.training
-    system.eval()
-    if ctx.is_distributed:
-        batches = data.iter_windows(batch_size, shard=(ctx.rank, ctx.world_size))
+    count = [0]
+
+    def add_loss(batch) -> None:
+        count[0] += batch.shape[0]
+        if with_loss and system.trainable:
+            for key, value in system.loss(batch.to(device)).items():
+                sums[key] = sums.get(key, 0.0) + value.detach().double().cpu() * batch.shape[0]
+
+    plans = getattr(system, "supports_planning", True)
+    if plans:
+        outcome = collect_plans(system, data, batch_size, device=device, shard=shard, on_batch=add_loss)
+        pred, gt = outcome.pred, outcome.gt
     else:
-        batches = data.iter_windows(batch_size)
-    try:
-        with torch.no_grad():
-            for batch in batches:
-                batch = batch.to(device)
-                b = batch.shape[0]
-                if with_loss and system.trainable:
-                    for key, value in system.loss(batch).items():
-                        sums[key] = sums.get(key, 0.0) + value.detach().double().cpu() * b
-                if plans:
-                    preds.append(system.plan(planning_query(batch))["plan"].cpu())
-                    gts.append(batch["action"].cpu())
-                else:  # the clip each position gets, as an index into the true order
-                    preds.append(order_shuffled_clips(system, batch, shuffles, device))
-                    gts.append(torch.arange(preds[-1].shape[1]).expand(b, -1))
-                count += b
-    finally:
-        system.train(was_training)
-    parts = ddist.all_gather_objects(
-        (torch.cat(preds) if preds else None, torch.cat(gts) if gts else None, sums, count)
-    )
-    pred = torch.cat([p[0] for p in parts if p[0] is not None])
-    gt = torch.cat([p[1] for p in parts if p[1] is not None])
+        pred, _ = collect_orders(system, data, batch_size, seed=seed, device=device, shard=shard, on_batch=add_loss)
+        gt = np.broadcast_to(np.arange(pred.shape[1]), pred.shape)
+    parts = ddist.all_gather_objects((pred, gt, sums, count[0]))
+    pred = np.concatenate([p[0] for p in parts if len(p[0])])
+    gt = np.concatenate([p[1] for p in parts if len(p[1])])
     total = sum(p[3] for p in parts)
-    metrics: dict[str, Any] = dict(planning_metrics(pred, gt) if plans else walkthrough_metrics(pred.numpy(), gt.numpy()))
+    metrics: dict[str, Any] = dict(planning_metrics(pred, gt) if plans else walkthrough_metrics(pred, gt))
     metrics["windows"] = int(total)
     if sums:
         merged: dict[str, torch.Tensor] = {}
