@@ -88,7 +88,7 @@ def model_config(cfg: DictConfig, name: str, seed: int, snapshot: Mapping | None
         if name == "random":
             merged["seed"] = int(seed)
         return merged
-    from ddn_rl.evaluation.pipeline import model_config as read_model_config
+    from ddn_rl.pipeline import model_config as read_model_config
 
     merged = read_model_config(name, as_dict(cfg.model_overrides.get(name, None)) or {}, CONFIG_DIR)
     if name == "random":
@@ -112,7 +112,7 @@ def make_datasets(cfg: DictConfig, horizon: int, data_overrides: Mapping | None 
     ``data_overrides`` change storage options only (e.g. ``keep_frames``); :func:`check_same_windows`
     verifies that they leave the windows as they are.
     """
-    from ddn_rl.evaluation.pipeline import make_splits
+    from ddn_rl.pipeline import make_splits
 
     node = OmegaConf.merge(cfg.data, data_overrides or {})
     root = node.get("cache_root", None)

@@ -95,7 +95,7 @@ def window_info(data, outcome):
     """Per window: task, video id, step positions and seconds (None when they cannot be matched)."""
     from ddn_rl.data.annotations import load_crosstask
     from ddn_rl.data.curation import describe_windows
-    from ddn_rl.data.features import make_feature_source
+    from ddn_rl.data.feature_sources import make_feature_source
 
     config = data.curation_config
     release = load_crosstask(config.annotations_root)

@@ -30,7 +30,7 @@ METRICS = ("success_rate", "mean_accuracy", "miou")
 
 
 def run(cfg: DictConfig) -> Path:
-    from ddn_rl.evaluation.pipeline import make_splits, model_config, train_and_evaluate
+    from ddn_rl.pipeline import make_splits, model_config, train_and_evaluate
     from ddn_rl.evaluation.plots import plot_metric_vs_horizon
     from ddn_rl.data.curation import CurationConfig, describe_protocol
     from ddn_rl.evaluation.report import describe_evaluation, evaluation_note, metrics_table, write_results

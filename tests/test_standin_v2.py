@@ -11,7 +11,8 @@ import pytest
 
 from ddn_rl.data.annotations import Segment, Task, VideoAnnotation, load_crosstask
 from ddn_rl.data.curation import ConfigError, CurationConfig, curate
-from ddn_rl.data.features import BLOCKS, FEATURE_DIM, make_feature_source
+from ddn_rl.data.feature_sources import make_feature_source
+from ddn_rl.data.features import BLOCKS, FEATURE_DIM
 from ddn_rl.data.standin import StandinFeatureSource
 from ddn_rl.data.standin_v2 import (
     RENDERER_VERSION,

@@ -108,7 +108,7 @@ def test_set_planner_replans_the_same_weights():
 
 def test_model_configs_of_the_default_and_the_paper_preset():
     """configs/model/ddn.yaml (this project's default) and ddn_paper.yaml (the paper) build and differ where documented."""
-    from ddn_rl.evaluation.pipeline import model_config
+    from ddn_rl.pipeline import model_config
 
     default, paper = model_config("ddn"), model_config("ddn_paper")
     assert paper["planner"]["score"] == "distance" and paper["planner"]["prior_weight"] == 0.0

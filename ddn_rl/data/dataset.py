@@ -95,7 +95,8 @@ from .curation import (
     curate,
     validate_horizon,
 )
-from .features import FEATURE_DIM, FeatureSource, make_feature_source
+from .feature_sources import make_feature_source
+from .features import FEATURE_DIM, FeatureSource
 from .queries import OFFLINE_RL_KEYS, offline_rl_entries
 from .samplers import WindowSampler
 

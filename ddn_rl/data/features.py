@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from .annotations import CrossTaskRelease, VideoAnnotation
+    from .annotations import VideoAnnotation
 
 logger = logging.getLogger(__name__)
 
@@ -152,16 +152,3 @@ class NpyFeatureSource(FeatureSource):
 
     def describe(self) -> str:
         return f"real CrossTask features from {self.folder}"
-
-
-def make_feature_source(config, release: CrossTaskRelease) -> FeatureSource:
-    """The feature source a :class:`~ddn_rl.data.curation.CurationConfig` asks for."""
-    if config.features == "real":
-        return NpyFeatureSource(config.features_root)
-    if config.features == "standin_v2":
-        from .standin_v2 import StandinV2FeatureSource
-
-        return StandinV2FeatureSource(release.tasks, release.videos, seed=config.standin_seed)
-    from .standin import StandinFeatureSource
-
-    return StandinFeatureSource(release.tasks, seed=config.standin_seed)

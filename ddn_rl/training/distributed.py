@@ -19,38 +19,15 @@ from __future__ import annotations
 import datetime
 import logging
 import os
-from dataclasses import dataclass
 from typing import Any
 
 import torch
 import torch.distributed as dist
 from torch import nn
 
+from ddn_rl.utils.distributed import DistributedContext, current_context, local_device  # noqa: F401 (re-exported)
+
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class DistributedContext:
-    """Where this process stands: its rank, the number of processes, and its local device index."""
-
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-
-    @property
-    def is_distributed(self) -> bool:
-        return self.world_size > 1
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-
-def current_context() -> DistributedContext:
-    """The context of the running process group (one process when none is initialised)."""
-    if dist.is_available() and dist.is_initialized():
-        return DistributedContext(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", dist.get_rank())))
-    return DistributedContext()
 
 
 def init_distributed(device: str | torch.device | None = None, backend: str | None = None, timeout_s: float = 600.0) -> DistributedContext:
@@ -79,14 +56,6 @@ def shutdown_distributed() -> None:
     """Leave the process group if one was joined."""
     if dist.is_available() and dist.is_initialized():
         dist.destroy_process_group()
-
-
-def local_device(device: str | torch.device) -> torch.device:
-    """``device`` for this process: ``cuda`` becomes ``cuda:LOCAL_RANK`` under torchrun."""
-    device = torch.device(device)
-    if device.type == "cuda" and device.index is None and current_context().is_distributed:
-        return torch.device("cuda", current_context().local_rank)
-    return device
 
 
 class LossForward(nn.Module):

@@ -21,7 +21,7 @@ def make_device(name):
     """
     import torch
 
-    from ddn_rl.training.distributed import local_device
+    from ddn_rl.utils.distributed import local_device
 
     if name in (None, "", "auto"):
         name = "cuda" if torch.cuda.is_available() else "cpu"

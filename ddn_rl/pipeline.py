@@ -1,6 +1,9 @@
 """Train (or load) one system for one horizon and score it on the test split: the step that the
 horizon sweep and the comparison recipes repeat over systems, horizons and seeds.
 
+The top layer of the package: it uses :mod:`ddn_rl.training` and :mod:`ddn_rl.evaluation` (which do
+not import it, nor evaluation training; docs/architecture.md).
+
 Examples:
     >>> cfg = model_config("ddn", overrides={"latent_dim": 64})
     >>> cfg["latent_dim"], "name" in cfg
@@ -16,7 +19,7 @@ from typing import Any, Mapping
 from omegaconf import OmegaConf
 
 #: the repository's configs/ folder (recipes and the pipeline read model configs from it)
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 
 
 def model_config(name: str, overrides: Mapping[str, Any] | None = None, config_dir: Path = CONFIG_DIR) -> dict:

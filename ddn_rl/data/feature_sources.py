@@ -1,0 +1,30 @@
+"""The feature source a :class:`~ddn_rl.data.curation.CurationConfig` asks for: real ``.npy`` features,
+the stand-in renderer (v1) or its second version (v2).
+
+It sits above :mod:`~ddn_rl.data.features` and the two renderers (which import ``features`` for the
+base class and the feature layout), so that ``features`` imports neither of them.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from .features import FeatureSource, NpyFeatureSource
+
+if TYPE_CHECKING:
+    from .annotations import CrossTaskRelease
+
+__all__ = ["make_feature_source"]
+
+
+def make_feature_source(config, release: CrossTaskRelease) -> FeatureSource:
+    """The feature source a :class:`~ddn_rl.data.curation.CurationConfig` asks for."""
+    if config.features == "real":
+        return NpyFeatureSource(config.features_root)
+    if config.features == "standin_v2":
+        from .standin_v2 import StandinV2FeatureSource  # imported when asked for: each renderer is large
+
+        return StandinV2FeatureSource(release.tasks, release.videos, seed=config.standin_seed)
+    from .standin import StandinFeatureSource
+
+    return StandinFeatureSource(release.tasks, seed=config.standin_seed)
