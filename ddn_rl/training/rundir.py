@@ -274,7 +274,8 @@ class RunDirCallback(_HydraCallback):
         try:
             self.lock = claim_run_dir(run_dir, task, resume=resume)
         except RunDirError as err:
-            print(f"error: {err}", file=sys.stderr)
+            # a hydra callback runs before the recipe's one-line error wrapper: the same line, the same exit code
+            sys.stderr.write(f"error: {err}\n")
             sys.exit(2)
         atexit.register(self.lock.release)  # also when the job exits early (status 2 on bad input)
 
