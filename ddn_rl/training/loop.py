@@ -398,6 +398,210 @@ def train_step(model, optimizer: torch.optim.Optimizer, batch, grad_clip: float 
     return entries
 
 
+@dataclass
+class _RunState:
+    """What an epoch loop carries from epoch to epoch, and what a checkpoint restores of it."""
+
+    history: list = field(default_factory=list)
+    best: dict | None = None  # the selected validation: epoch, score, metrics, path
+    stale: int = 0  # validations since the best one
+    last_val: dict = field(default_factory=dict)
+    start_epoch: int = 0
+    resumed_batch: int | None = None  # the global batch size of the resumed run
+
+
+@dataclass
+class _Checkpoints:
+    """Where a run writes ``last.pt`` and ``best.pt``, and the digest of the data it trains on."""
+
+    last: Path
+    best: Path
+    digest: str
+
+    @classmethod
+    def under(cls, run_dir, train_data) -> "_Checkpoints":
+        folder = Path(run_dir) / "checkpoints"
+        return cls(folder / "last.pt", folder / "best.pt", dataset_digest(train_data))
+
+
+def _evaluate_untrained(system, val_data, cfg, paths: _Checkpoints, logger) -> TrainResult:
+    """A system without gradient training: validate once, checkpoint it as epoch 0 (last = best)."""
+    last_val = evaluate_windows(system, val_data, cfg["val_batch_size"], with_loss=False) if val_data is not None else {}
+    history = [{"epoch": 0, **flatten_metrics(last_val, prefix="val/")}]
+    if ddist.current_context().is_main:
+        save_checkpoint(paths.last, system, data_digest=paths.digest, epoch=0, train_config=cfg,
+                        extra={"history": history, "best": None, "stale": 0})
+        _atomic_copy(paths.last, paths.best)
+        log_scalars(logger, history[0], step=0)
+        log_artifact(logger, paths.best, f"{system.system_name}-checkpoint", metadata=last_val)
+    ddist.barrier()
+    return TrainResult(paths.best, paths.last, last_val, history, best_epoch=0)
+
+
+def _resume_from(resume, system, optimizer, scheduler, generator, train_data, cfg, seed: int, paths: _Checkpoints) -> _RunState:
+    """Restore weights, optimiser, scheduler, RNG and sampler states and the selection state from ``resume``."""
+    ctx = ddist.current_context()
+    payload = load_checkpoint(resume, map_location="cpu")
+    check_compatible(payload, system, paths.digest, cfg, path=resume)
+    if payload.get("optimizer") is None:
+        raise CheckpointError(f"checkpoint {resume}: holds no optimiser state, cannot resume training")
+    system.load_state_dict(payload["model"])
+    optimizer.load_state_dict(payload["optimizer"])
+    if scheduler is not None and payload.get("scheduler") is not None:
+        scheduler.load_state_dict(payload["scheduler"])
+    extra = payload.get("extra") or {}
+    state = _RunState(history=list(extra.get("history", [])), best=extra.get("best"), stale=int(extra.get("stale", 0)),
+                      last_val=dict(extra.get("last_val", {})), start_epoch=int(payload["epoch"]) + 1,
+                      resumed_batch=extra.get("global_batch"))
+    ranks = (payload.get("rng") or {}).get("ranks", [])
+    if len(ranks) == ctx.world_size:
+        _restore_rank_state(ranks[ctx.rank], generator, train_data)
+    else:
+        log.warning("checkpoint %s was written by %d rank(s), this run has %d: sampling streams restart",
+                    resume, len(ranks), ctx.world_size)
+        if ranks:
+            restore_rng_state(ranks[0])
+        generator.manual_seed(hash((seed, ctx.rank, payload["epoch"])) % 2**63)
+    if ctx.is_main and state.best is not None:
+        _restore_best(state.best, paths.best, Path(resume), payload)
+    if state.best is not None:
+        state.best["path"] = str(paths.best)
+    log.info("resumed from %s at epoch %d", resume, state.start_epoch)
+    return state
+
+
+class _Progress:
+    """The tqdm bar of rank 0 (no-op elsewhere and with ``progress=False``)."""
+
+    def __init__(self, enabled: bool):
+        self.bar = None
+        if enabled and ddist.current_context().is_main:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=None, desc="train", dynamic_ncols=True, leave=True)
+
+    def start(self, total_steps: int) -> None:
+        if self.bar is not None and self.bar.total is None:
+            self.bar.reset(total=total_steps)
+
+    def step(self, text) -> None:
+        """One step done; ``text()`` (called only when shown) describes it."""
+        if self.bar is not None:
+            self.bar.update(1)
+            if text is not None:
+                self.bar.set_postfix_str(text(), refresh=False)
+
+    def describe(self, text: str) -> None:
+        if self.bar is not None:
+            self.bar.set_postfix_str(text)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _val_text(last_val: Mapping[str, Any], with_sr: bool = False) -> str:
+    if "mean_accuracy" not in last_val:
+        return ""
+    return f" val_acc {last_val['mean_accuracy']:.3f}" + (f" val_sr {last_val['success_rate']:.3f}" if with_sr else "")
+
+
+@dataclass
+class _Epoch:
+    """One pass of optimisation steps: the mean entries, windows seen, steps, seconds."""
+
+    means: dict
+    seen: int
+    steps: int
+    seconds: float
+
+
+def _train_epoch(model, optimizer, train_data, cfg, run: dict, state: _RunState, bar: _Progress, epoch: int, resume) -> _Epoch:
+    """``run['steps']`` optimisation steps (the first epoch fixes it from the batch size, and ``run['global_batch']``).
+
+    ``run`` carries what the first step of a run measures; a resumed run must sample the global batch
+    size it was trained with.
+    """
+    ctx = ddist.current_context()
+    device, epochs = run["device"], cfg["epochs"]
+    sums: dict[str, torch.Tensor] = {}
+    seen, step = 0, 0
+    t0 = time.perf_counter()
+    while run["steps"] is None or step < run["steps"]:
+        batch = train_data.sample()
+        if batch.device != device:
+            batch = batch.to(device, non_blocking=True)
+        if run["steps"] is None:
+            run["steps"] = max(1, math.ceil(int(train_data.num_windows) / (batch.shape[0] * ctx.world_size)))
+        if run["global_batch"] is None:
+            run["global_batch"] = int(batch.shape[0]) * ctx.world_size
+            if state.resumed_batch is not None and int(state.resumed_batch) != run["global_batch"]:
+                raise CheckpointError(
+                    f"checkpoint {resume}: was trained with batch_size {state.resumed_batch}, this run samples {run['global_batch']} "
+                    f"windows per step; resume with batch_size={state.resumed_batch} (the epoch length, the sampling order "
+                    "and the schedule depend on it)")
+        bar.start((epochs - state.start_epoch) * run["steps"])
+        entries = train_step(model, optimizer, batch, cfg["grad_clip"])
+        loss = entries.pop("loss")
+        for key, value in entries.items():
+            value = value.detach()
+            sums[key] = sums[key] + value if key in sums else value.clone()
+        seen += batch.shape[0]
+        step += 1
+        shown = step % 10 == 0 or step == run["steps"]
+        bar.step((lambda: f"epoch {epoch + 1}/{epochs} loss {float(loss.detach()):.4f}" + _val_text(state.last_val)) if shown else None)
+    return _Epoch({k: (v / step).cpu() for k, v in sums.items()}, seen, step, time.perf_counter() - t0)
+
+
+def _validate(system, val_data, cfg, scheduler, train_loss: float, state: _RunState, epoch: int, record: dict, paths: _Checkpoints) -> None:
+    """Calibrate, validate, step the scheduler on the validation loss and update the selection (into ``state``, ``record``)."""
+    t1 = time.perf_counter()
+    if hasattr(system, "calibrate"):  # e.g. T's goal variance for DDN's likelihood score
+        system.calibrate(val_data, cfg["val_batch_size"])
+    state.last_val = evaluate_windows(system, val_data, cfg["val_batch_size"])
+    record["time/val_s"] = time.perf_counter() - t1
+    record.update(flatten_metrics(state.last_val, prefix="val/"))
+    if scheduler is not None:
+        scheduler.step(state.last_val.get("loss", train_loss))
+    score = _score(state.last_val, cfg["selection"])
+    if state.best is None or score > tuple(state.best["score"]):
+        state.best = {"epoch": epoch + 1, "score": list(score), "metrics": dict(state.last_val), "path": str(paths.best)}
+        state.stale = 0
+    else:
+        state.stale += 1
+
+
+def _save_epoch(system, optimizer, scheduler, generator, train_data, cfg, state: _RunState, run: dict, epoch: int, seed: int,
+                paths: _Checkpoints, record: dict, logger) -> None:
+    """``last.pt`` after every epoch (every rank's sampling state gathered), copied to ``best.pt`` when this epoch is the best."""
+    rng_states = ddist.all_gather_objects(_rank_state(generator, train_data))
+    if ddist.current_context().is_main:
+        extra = {"history": state.history, "best": state.best, "stale": state.stale, "last_val": state.last_val,
+                 "global_batch": run["global_batch"], "seed": int(seed)}
+        save_checkpoint(paths.last, system, data_digest=paths.digest, optimizer=optimizer, scheduler=scheduler,
+                        rng={"ranks": rng_states}, epoch=epoch, train_config=cfg, extra=extra)
+        if state.best is not None and state.best["epoch"] == epoch + 1:
+            _atomic_copy(paths.last, paths.best)
+        log_scalars(logger, record, step=epoch + 1)
+
+
+def _finish(system, state: _RunState, paths: _Checkpoints, logger, epoch: int) -> TrainResult:
+    """Log the final checkpoint as an artifact and say what the run selected."""
+    ctx, best = ddist.current_context(), state.best
+    if ctx.is_main and logger is not None and (paths.best.is_file() or paths.last.is_file()):
+        final = paths.best if paths.best.is_file() else paths.last
+        log_artifact(logger, final, f"{system.system_name}-checkpoint",
+                     metadata={"epoch": best["epoch"] if best else epoch + 1, **flatten_metrics(best["metrics"] if best else state.last_val)})
+    ddist.barrier()
+    return TrainResult(
+        best_checkpoint=paths.best if best is not None else None,
+        last_checkpoint=paths.last if (paths.last.is_file() or not ctx.is_main) else None,
+        val_metrics=dict(best["metrics"]) if best is not None else dict(state.last_val),
+        history=state.history,
+        best_epoch=best["epoch"] if best is not None else None,
+    )
+
+
 def train_system(
     system,
     train_data,
@@ -430,189 +634,53 @@ def train_system(
         cfg["selection"] = list(WALKTHROUGH_SELECTION)
     if val_data is not None and system.trainable:
         check_selection(system, val_data, cfg)
-    ctx = ddist.current_context()
-    run_dir = Path(run_dir)
-    ckpt_dir = run_dir / "checkpoints"
-    last_path, best_path = ckpt_dir / "last.pt", ckpt_dir / "best.pt"
-    digest = dataset_digest(train_data)
+    paths = _Checkpoints.under(run_dir, train_data)
     epochs = cfg["epochs"]
-
     if resume is None:
         seed_everything(seed)
     system.fit(train_data)
-
-    history: list[dict] = []
-    best: dict[str, Any] | None = None
-    stale = 0
-    start_epoch = 0
-    last_val: dict[str, Any] = {}
-
     if not system.trainable:
-        if val_data is not None:
-            last_val = evaluate_windows(system, val_data, cfg["val_batch_size"], with_loss=False)
-        record = {"epoch": 0, **flatten_metrics(last_val, prefix="val/")}
-        history.append(record)
-        if ctx.is_main:
-            save_checkpoint(last_path, system, data_digest=digest, epoch=0, train_config=cfg,
-                            extra={"history": history, "best": None, "stale": 0})
-            _atomic_copy(last_path, best_path)
-            log_scalars(logger, record, step=0)
-            log_artifact(logger, best_path, f"{system.system_name}-checkpoint", metadata=last_val)
-        ddist.barrier()
-        return TrainResult(best_path, last_path, last_val, history, best_epoch=0)
+        return _evaluate_untrained(system, val_data, cfg, paths, logger)
 
+    # factories: optimiser, scheduler, this rank's sampling stream, (resumed) run state, DDP wrapper
     optimizer = make_optimizer(system.parameters(), cfg)
     scheduler = make_scheduler(optimizer, cfg)
-    generator = sampling_generator(seed, ctx.rank)
+    generator = sampling_generator(seed, ddist.current_context().rank)
     if hasattr(train_data, "set_rng"):
         train_data.set_rng(generator)
-
-    resumed_batch = None
-    if resume is not None:
-        payload = load_checkpoint(resume, map_location="cpu")
-        check_compatible(payload, system, digest, cfg, path=resume)
-        if payload.get("optimizer") is None:
-            raise CheckpointError(f"checkpoint {resume}: holds no optimiser state, cannot resume training")
-        system.load_state_dict(payload["model"])
-        optimizer.load_state_dict(payload["optimizer"])
-        if scheduler is not None and payload.get("scheduler") is not None:
-            scheduler.load_state_dict(payload["scheduler"])
-        extra = payload.get("extra") or {}
-        history = list(extra.get("history", []))
-        best = extra.get("best")
-        stale = int(extra.get("stale", 0))
-        last_val = dict(extra.get("last_val", {}))
-        rng = payload.get("rng") or {}
-        ranks = rng.get("ranks", [])
-        if len(ranks) == ctx.world_size:
-            _restore_rank_state(ranks[ctx.rank], generator, train_data)
-        else:
-            log.warning("checkpoint %s was written by %d rank(s), this run has %d: sampling streams restart",
-                        resume, len(ranks), ctx.world_size)
-            if ranks:
-                restore_rng_state(ranks[0])
-            generator.manual_seed(hash((seed, ctx.rank, payload["epoch"])) % 2**63)
-        start_epoch = int(payload["epoch"]) + 1
-        resumed_batch = extra.get("global_batch")
-        if ctx.is_main and best is not None:
-            _restore_best(best, best_path, Path(resume), payload)
-        if best is not None:
-            best["path"] = str(best_path)
-        log.info("resumed from %s at epoch %d", resume, start_epoch)
-
+    state = _RunState() if resume is None else _resume_from(resume, system, optimizer, scheduler, generator, train_data, cfg, seed, paths)
     model = ddist.wrap_data_parallel(system, find_unused_parameters=cfg["find_unused_parameters"])
-    device = system.device
-    steps = cfg["steps_per_epoch"]
-    bar = None
-    if progress and ctx.is_main:
-        from tqdm.auto import tqdm
+    run = {"device": system.device, "steps": cfg["steps_per_epoch"], "global_batch": None}
+    bar = _Progress(progress)
 
-        bar = tqdm(total=None, desc="train", dynamic_ncols=True, leave=True)
-
-    num_windows = int(train_data.num_windows)
-    global_batch = None  # windows per optimisation step over all ranks, recorded in every checkpoint
-    epoch = start_epoch - 1
-    for epoch in range(start_epoch, epochs):
+    # the loop: train, validate (select, schedule), checkpoint
+    epoch = state.start_epoch - 1
+    for epoch in range(state.start_epoch, epochs):
         system.train()
-        sums: dict[str, torch.Tensor] = {}
-        seen = 0
-        t0 = time.perf_counter()
-        step = 0
-        while steps is None or step < steps:
-            batch = train_data.sample()
-            if batch.device != device:
-                batch = batch.to(device, non_blocking=True)
-            if steps is None:
-                steps = max(1, math.ceil(num_windows / (batch.shape[0] * ctx.world_size)))
-            if global_batch is None:
-                global_batch = int(batch.shape[0]) * ctx.world_size
-                if resumed_batch is not None and int(resumed_batch) != global_batch:
-                    raise CheckpointError(
-                        f"checkpoint {resume}: was trained with batch_size {resumed_batch}, this run samples {global_batch} "
-                        f"windows per step; resume with batch_size={resumed_batch} (the epoch length, the sampling order "
-                        "and the schedule depend on it)")
-            if bar is not None and bar.total is None:
-                bar.reset(total=(epochs - start_epoch) * steps)
-            entries = train_step(model, optimizer, batch, cfg["grad_clip"])
-            loss = entries.pop("loss")
-            for key, value in entries.items():
-                value = value.detach()
-                sums[key] = sums[key] + value if key in sums else value.clone()
-            seen += batch.shape[0]
-            step += 1
-            if bar is not None:
-                bar.update(1)
-                if step % 10 == 0 or step == steps:
-                    bar.set_postfix_str(f"epoch {epoch + 1}/{epochs} loss {float(loss.detach()):.4f}" + (
-                        f" val_acc {last_val['mean_accuracy']:.3f}" if "mean_accuracy" in last_val else ""), refresh=False)
-        train_time = time.perf_counter() - t0
-        train_means = {k: (v / step).cpu() for k, v in sums.items()}
-        train_loss = float(_loss_sum(train_means))
+        done = _train_epoch(model, optimizer, train_data, cfg, run, state, bar, epoch, resume)
+        train_loss = float(_loss_sum(done.means))
         if not math.isfinite(train_loss):
             raise FloatingPointError(f"training diverged at epoch {epoch + 1}: loss {train_loss}")
         record: dict[str, Any] = {
             "epoch": epoch + 1,
             "lr": optimizer.param_groups[0]["lr"],
             "train/loss": train_loss,
-            **flatten_metrics(train_means, prefix="train/"),
-            "throughput/samples_per_s": seen * ctx.world_size / max(train_time, 1e-9),
-            "time/train_s": train_time,
+            **flatten_metrics(done.means, prefix="train/"),
+            "throughput/samples_per_s": done.seen * ddist.current_context().world_size / max(done.seconds, 1e-9),
+            "time/train_s": done.seconds,
         }
-
-        validated = val_data is not None and ((epoch + 1) % cfg["val_every"] == 0 or epoch + 1 == epochs)
-        if validated:
-            t1 = time.perf_counter()
-            if hasattr(system, "calibrate"):  # e.g. T's goal variance for DDN's likelihood score
-                system.calibrate(val_data, cfg["val_batch_size"])
-            last_val = evaluate_windows(system, val_data, cfg["val_batch_size"])
-            record["time/val_s"] = time.perf_counter() - t1
-            record.update(flatten_metrics(last_val, prefix="val/"))
-            if scheduler is not None:
-                scheduler.step(last_val.get("loss", train_loss))
-            score = _score(last_val, cfg["selection"])
-            if best is None or score > tuple(best["score"]):
-                best = {"epoch": epoch + 1, "score": list(score), "metrics": dict(last_val), "path": str(best_path)}
-                stale = 0
-            else:
-                stale += 1
+        if val_data is not None and ((epoch + 1) % cfg["val_every"] == 0 or epoch + 1 == epochs):
+            _validate(system, val_data, cfg, scheduler, train_loss, state, epoch, record, paths)
         elif val_data is None and scheduler is not None:
             scheduler.step(train_loss)
-        history.append(record)
-
-        rng_states = ddist.all_gather_objects(_rank_state(generator, train_data))
-        if ctx.is_main:
-            extra = {"history": history, "best": best, "stale": stale, "last_val": last_val,
-                     "global_batch": global_batch, "seed": int(seed)}
-            save_checkpoint(
-                last_path, system, data_digest=digest, optimizer=optimizer, scheduler=scheduler,
-                rng={"ranks": rng_states}, epoch=epoch, train_config=cfg, extra=extra,
-            )
-            if best is not None and best["epoch"] == epoch + 1:
-                _atomic_copy(last_path, best_path)
-            log_scalars(logger, record, step=epoch + 1)
-        if bar is not None:
-            bar.set_postfix_str(
-                f"epoch {epoch + 1}/{epochs} loss {train_loss:.4f}"
-                + (f" val_acc {last_val['mean_accuracy']:.3f} val_sr {last_val['success_rate']:.3f}" if "mean_accuracy" in last_val else "")
-            )
+        state.history.append(record)
+        _save_epoch(system, optimizer, scheduler, generator, train_data, cfg, state, run, epoch, seed, paths, record, logger)
+        bar.describe(f"epoch {epoch + 1}/{epochs} loss {train_loss:.4f}" + _val_text(state.last_val, with_sr=True))
         ddist.barrier()
         if on_epoch_end is not None:
             on_epoch_end(epoch, record)
-        if cfg["early_stopping"] is not None and stale >= cfg["early_stopping"]:
-            log.info("early stopping after epoch %d: no improvement in %d validations", epoch + 1, stale)
+        if cfg["early_stopping"] is not None and state.stale >= cfg["early_stopping"]:
+            log.info("early stopping after epoch %d: no improvement in %d validations", epoch + 1, state.stale)
             break
-    if bar is not None:
-        bar.close()
-
-    if ctx.is_main and logger is not None and (best_path.is_file() or last_path.is_file()):
-        final = best_path if best_path.is_file() else last_path
-        log_artifact(logger, final, f"{system.system_name}-checkpoint",
-                     metadata={"epoch": best["epoch"] if best else epoch + 1, **flatten_metrics(best["metrics"] if best else last_val)})
-    ddist.barrier()
-    return TrainResult(
-        best_checkpoint=best_path if best is not None else None,
-        last_checkpoint=last_path if (last_path.is_file() or not ctx.is_main) else None,
-        val_metrics=dict(best["metrics"]) if best is not None else dict(last_val),
-        history=history,
-        best_epoch=best["epoch"] if best is not None else None,
-    )
+    bar.close()
+    return _finish(system, state, paths, logger, epoch)
