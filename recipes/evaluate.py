@@ -138,13 +138,8 @@ def plot_accuracy_by_step(acc, path: Path) -> Path:
     return path
 
 
-def run(cfg: DictConfig) -> Path:
-    from ddn_rl.evaluation.evaluate import collect_plans, evaluate_planning, evaluate_uncertainty, evaluate_walkthrough
-    from ddn_rl.evaluation.report import metrics_table, plain, write_predictions, write_results
-    from ddn_rl.training.checkpoint import check_best, dataset_digest, load_checkpoint, load_system
-    from ddn_rl.training.logging import close_logger, log_artifact, log_scalars, make_logger
-    from ddn_rl.utils.recipe import make_device
-
+def check_options(cfg: DictConfig) -> None:
+    """The evaluation's own options (split, sizes, seed, confidence), before anything is loaded."""
     if cfg.split not in ("test", "val"):
         raise ValueError(f"split: {cfg.split!r} is not one of ['test', 'val']")
     for key, low in (("batch_size", 1), ("bootstrap_resamples", 1), ("examples", 0), ("seed", 0)):
@@ -154,8 +149,12 @@ def run(cfg: DictConfig) -> Path:
         raise ValueError(f"confidence: must be a number in (0, 1), got {cfg.confidence!r}")
     if not 0.0 < float(cfg.confidence) < 1.0:
         raise ValueError(f"confidence: must be in (0, 1), got {cfg.confidence}")
-    device = make_device(cfg.device)
-    run_dir = Path(os.getcwd())
+
+
+def load_for_evaluation(cfg: DictConfig, device):
+    """``(checkpoint, system, data)``: the verified checkpoint, its system (with ``planner.*`` overrides) and the split it plans."""
+    from ddn_rl.training.checkpoint import check_best, dataset_digest, load_checkpoint, load_system
+
     checkpoint = find_checkpoint(cfg.checkpoint)
     payload = load_checkpoint(checkpoint)  # verified: checksums of weights and state
     if checkpoint.name == "best.pt":
@@ -179,23 +178,13 @@ def run(cfg: DictConfig) -> Path:
                              f"curates {digest} (another run's config, or the annotations/features changed); pass "
                              "data_from_run=false with the data.* options to evaluate it on other data")
         log.warning("checkpoint %s was trained on data with digest %s, evaluating on %s", checkpoint, payload.get("data_digest"), digest)
+    return checkpoint, system, data
 
-    t0 = time.perf_counter()
-    outcome = collect_plans(system, data, batch_size=int(cfg.batch_size), device=device)
-    plan_s = time.perf_counter() - t0
-    interval = cfg.get("interval", "videos")
-    miou_batch = cfg.get("miou_batch_size", 32)
-    planning = evaluate_planning(outcome, confidence=float(cfg.confidence), n_resamples=int(cfg.bootstrap_resamples), seed=int(cfg.seed),
-                                 interval=interval, miou_batch_size=None if miou_batch is None else int(miou_batch))
-    walk = None
-    if cfg.walkthrough and getattr(system, "supports_walkthrough", False):
-        walk = evaluate_walkthrough(system, data, batch_size=int(cfg.batch_size), seed=int(cfg.seed), confidence=float(cfg.confidence),
-                                    n_resamples=int(cfg.bootstrap_resamples), device=device, interval=interval)
-    uncertainty = evaluate_uncertainty(outcome, data.num_actions, weights=cfg.get("plan_weights", "softmax"))
-    from ddn_rl.data.curation import describe_protocol
-    from ddn_rl.evaluation.report import describe_evaluation, evaluation_note
 
-    description = describe_evaluation(describe_protocol(data.curation_config), planning["interval"], planning["metric_variants"])
+def print_report(cfg, system, data, outcome, planning, walk, uncertainty, description, plan_s: float, device) -> list:
+    """The tables on stdout (planning with intervals, named variants, walkthrough, probabilistic plans) and a few
+    example plans; returns the example rows."""
+    from ddn_rl.evaluation.report import evaluation_note, metrics_table, plain
 
     name = f"{system.system_name} (T={data.horizon})"
     m, iv = planning["metrics"], planning["intervals"]
@@ -203,6 +192,7 @@ def run(cfg: DictConfig) -> Path:
     variants = {name: {k: m[k] for k in m if k not in HEADLINE}}
     level = int(round(100 * float(cfg.confidence)))
     units = "videos" if planning["interval"]["method"] == "videos" else "windows"
+    miou_batch = cfg.get("miou_batch_size", 32)
     print(f"\n{cfg.split} split: {outcome.gt.shape[0]} windows of {planning['interval']['num_videos'] or '?'} videos, "
           f"planned in {plan_s:.2f} s on {device}")
     print(evaluation_note(description))
@@ -225,17 +215,19 @@ def run(cfg: DictConfig) -> Path:
         print(f"\nProbabilistic plans: the K = {uncertainty['k']} best plans per window, weights = {uncertainty['weights_description']}; "
               f"reference = {uncertainty['groups']}; KL, NLL in nats over whole plans (docs/metrics.md); no intervals:\n"
               + metrics_table({name: {k: um[k] for k in ("mode_precision", "mode_recall", "kl", "nll")}}, fmt={"kl": plain, "nll": plain}))
-    names = data.action_names
-    examples = example_rows(outcome, names, int(cfg.examples))
+    examples = example_rows(outcome, data.action_names, int(cfg.examples))
     for window, gt, pred, ok in examples[:5]:
         print(f"  window {window}: {'✓' if ok else '✗'}  truth: {gt}\n{'':>{len(str(window)) + 13}}plan:  {pred}")
+    return examples
 
-    predictions = write_predictions(run_dir / "predictions.jsonl", outcome.window, outcome.gt, outcome.pred, names,
-                                    window_info=window_info(data, outcome))
-    plot = plot_accuracy_by_step(planning["accuracy_by_step"], run_dir / "accuracy_by_step.png")
+
+def log_evaluation(cfg, run_dir: Path, system, data, planning, walk, examples, predictions: Path, plot: Path) -> None:
+    """Metrics, example plans, the accuracy-by-step plot and the predictions file to the configured logger."""
+    from ddn_rl.training.logging import close_logger, log_artifact, log_scalars, make_logger
+
     logger = make_logger(cfg.logger, run_dir, f"eval_{system.system_name}_T{data.horizon}", config=OmegaConf.to_container(cfg, resolve=True))
     try:
-        log_scalars(logger, {f"{cfg.split}/{k}": v for k, v in m.items()})
+        log_scalars(logger, {f"{cfg.split}/{k}": v for k, v in planning["metrics"].items()})
         if walk is not None:
             log_scalars(logger, {f"{cfg.split}/walkthrough/{k}": v for k, v in walk["metrics"].items()})
         if logger is not None and type(logger).__name__ == "WandbLogger":
@@ -246,6 +238,38 @@ def run(cfg: DictConfig) -> Path:
         log_artifact(logger, predictions, name=f"predictions_{system.system_name}_T{data.horizon}", kind="predictions")
     finally:
         close_logger(logger)
+
+
+def run(cfg: DictConfig) -> Path:
+    from ddn_rl.data.curation import describe_protocol
+    from ddn_rl.evaluation.evaluate import collect_plans, evaluate_planning, evaluate_uncertainty, evaluate_walkthrough
+    from ddn_rl.evaluation.report import describe_evaluation, write_predictions, write_results
+    from ddn_rl.utils.recipe import make_device
+
+    check_options(cfg)
+    device = make_device(cfg.device)
+    run_dir = Path(os.getcwd())
+    checkpoint, system, data = load_for_evaluation(cfg, device)
+
+    t0 = time.perf_counter()
+    outcome = collect_plans(system, data, batch_size=int(cfg.batch_size), device=device)
+    plan_s = time.perf_counter() - t0
+    interval = cfg.get("interval", "videos")
+    miou_batch = cfg.get("miou_batch_size", 32)
+    planning = evaluate_planning(outcome, confidence=float(cfg.confidence), n_resamples=int(cfg.bootstrap_resamples), seed=int(cfg.seed),
+                                 interval=interval, miou_batch_size=None if miou_batch is None else int(miou_batch))
+    walk = None
+    if cfg.walkthrough and getattr(system, "supports_walkthrough", False):
+        walk = evaluate_walkthrough(system, data, batch_size=int(cfg.batch_size), seed=int(cfg.seed), confidence=float(cfg.confidence),
+                                    n_resamples=int(cfg.bootstrap_resamples), device=device, interval=interval)
+    uncertainty = evaluate_uncertainty(outcome, data.num_actions, weights=cfg.get("plan_weights", "softmax"))
+    description = describe_evaluation(describe_protocol(data.curation_config), planning["interval"], planning["metric_variants"])
+    examples = print_report(cfg, system, data, outcome, planning, walk, uncertainty, description, plan_s, device)
+
+    predictions = write_predictions(run_dir / "predictions.jsonl", outcome.window, outcome.gt, outcome.pred, data.action_names,
+                                    window_info=window_info(data, outcome))
+    plot = plot_accuracy_by_step(planning["accuracy_by_step"], run_dir / "accuracy_by_step.png")
+    log_evaluation(cfg, run_dir, system, data, planning, walk, examples, predictions, plot)
     config = OmegaConf.to_container(cfg, resolve=True)
     config["data"] = {**data.curation_config.to_dict(), "cache_root": cfg.data.get("cache_root")}  # the data actually used
     results = {
