@@ -327,3 +327,25 @@ def test_torchrl_planners_run_on_the_relaxed_action(planner, relaxation):
     plan = env.action_ids(rollout["action"])
     assert plan.shape == (5, 3) and plan.dtype == torch.int64 and ((plan >= 0) & (plan < A)).all()
     assert rollout["next", "done"][:, -1].all()
+
+
+# ---- the progress reward the policy recipe trains on ---------------------------------------------------
+def test_goal_progress_reward_telescopes_to_the_final_distance():
+    from torchrl.envs import Compose, RewardSum, TransformedEnv
+
+    from ddn_rl.envs import LatentPlanningEnv
+    from ddn_rl.envs.transforms import GoalProgressReward, mean_start_distance
+
+    data, ddn = _synthetic(), make_ddn()
+    base = LatentPlanningEnv(ddn, horizon=3, reset_source=data, batch_size=[6], seed=0)
+    scale = mean_start_distance(base)
+    starts, goals = _encoded_starts_and_goals(ddn, data)
+    assert scale > 0 and abs(scale - float((starts - goals).pow(2).sum(-1).mean())) < 0.5 * scale
+    env = TransformedEnv(base, Compose(GoalProgressReward(scale), RewardSum()))
+    rollout = env.rollout(3)
+    d2 = lambda x, g: (x - g).pow(2).sum(-1)  # noqa: E731
+    expected = (d2(rollout["state"][:, 0], rollout["goal_state"][:, 0])
+                - d2(rollout["next", "state"][:, -1], rollout["goal_state"][:, 0])) / scale
+    assert torch.allclose(rollout["next", "episode_reward"][:, -1].squeeze(-1), expected, atol=1e-5)
+    with pytest.raises(ValueError, match="scale"):
+        GoalProgressReward(0.0)
