@@ -21,6 +21,8 @@ env:
   reset_source: dataset # dataset (the train split's windows) | normal (N(0, I) latents: the old behaviour)
   reward: progress      # progress (GoalProgressReward, scaled by the mean start distance) | env (the env's -||x - x_g||²
                         # after each step) | env_scaled (the same / the mean start distance, TorchRL's RewardScaling)
+                        # | likelihood (progress + log P of each action: the beam's likelihood score, PriorLogProbReward)
+  prior_scale: 1.0      # likelihood: multiplies the log P weight that makes the return the likelihood score
 
 policy:
   hidden: 256

@@ -80,13 +80,18 @@ def make_env(cfg: DictConfig, ddn, train, scale: float | None, batch_size=()):
     """The latent env with dataset (or N(0, I)) resets, the configured reward, and the episode return."""
     from torchrl.envs import Compose, RewardScaling, RewardSum, TransformedEnv
 
-    from ddn_rl.envs import LatentPlanningEnv
-    from ddn_rl.envs.transforms import GoalProgressReward
+    from ddn_rl.envs import LatentPlanningEnv, recurrent_state_primer
+    from ddn_rl.envs.transforms import GoalProgressReward, PriorLogProbReward, likelihood_prior_weight
 
     source = train if cfg.env.reset_source == "dataset" else "normal"
     base = LatentPlanningEnv(ddn, cfg.horizon, reset_source=source, batch_size=batch_size, seed=int(cfg.seed))
-    transforms = {"progress": [GoalProgressReward(scale)], "env_scaled": [RewardScaling(0.0, 1.0 / scale)], "env": []}
-    return TransformedEnv(base, Compose(*transforms[cfg.env.reward], RewardSum()))
+    if cfg.env.reward == "likelihood":  # progress + log P, weighted as the likelihood plan score
+        prior = ddn.action_prior_module()
+        weight = likelihood_prior_weight(ddn, scale) * float(cfg.env.prior_scale)
+        transforms = [recurrent_state_primer(prior), GoalProgressReward(scale), PriorLogProbReward(prior, weight)]
+    else:
+        transforms = {"progress": [GoalProgressReward(scale)], "env_scaled": [RewardScaling(0.0, 1.0 / scale)], "env": []}[cfg.env.reward]
+    return TransformedEnv(base, Compose(*transforms, RewardSum()))
 
 
 def make_qnet(cfg: DictConfig, ddn):
@@ -196,7 +201,7 @@ def run(cfg: DictConfig) -> Path:
     if cfg.threads is not None:
         torch.set_num_threads(int(cfg.threads))
     for key in ("reset_source", "reward"):
-        allowed = {"reset_source": ("dataset", "normal"), "reward": ("progress", "env", "env_scaled")}[key]
+        allowed = {"reset_source": ("dataset", "normal"), "reward": ("progress", "likelihood", "env", "env_scaled")}[key]
         if cfg.env[key] not in allowed:
             raise ValueError(f"env.{key}: {cfg.env[key]!r} is not one of {list(allowed)}")
     seed_everything(int(cfg.seed))
@@ -232,7 +237,7 @@ def run(cfg: DictConfig) -> Path:
     log.info("before training: SR %.4f, return %.3f", evaluations[0]["success_rate"], evaluations[0]["return"])
     t_loop = time.perf_counter()
     for i, data in enumerate(collector, start=1):
-        buffer.extend(data.reshape(-1))
+        buffer.extend(data.reshape(-1).exclude("recurrent_state", ("next", "recurrent_state")))  # P's, for the reward only
         losses = []
         for _ in range(int(cfg.dqn.updates_per_batch)):
             loss = loss_fn(buffer.sample())["loss"]

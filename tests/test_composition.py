@@ -349,3 +349,37 @@ def test_goal_progress_reward_telescopes_to_the_final_distance():
     assert torch.allclose(rollout["next", "episode_reward"][:, -1].squeeze(-1), expected, atol=1e-5)
     with pytest.raises(ValueError, match="scale"):
         GoalProgressReward(0.0)
+
+
+def test_prior_log_prob_reward_adds_P_along_the_episode():
+    from torchrl.envs import Compose, TransformedEnv
+
+    from ddn_rl.envs import LatentPlanningEnv, recurrent_state_primer
+    from ddn_rl.envs.transforms import GoalProgressReward, PriorLogProbReward, likelihood_prior_weight
+
+    data, ddn = _synthetic(), make_ddn()
+    prior = ddn.action_prior_module()
+    weight = likelihood_prior_weight(ddn, 2.0)
+    assert weight == pytest.approx(1.0)  # uncalibrated: sigma^2 = 1, w = 1/2, times scale 2
+    base = LatentPlanningEnv(ddn, horizon=3, reset_source=data, batch_size=[5], seed=0)
+    plain = TransformedEnv(base, GoalProgressReward(2.0))
+    with_prior = TransformedEnv(LatentPlanningEnv(ddn, 3, reset_source=data, batch_size=[5], seed=0),
+                                Compose(recurrent_state_primer(prior), GoalProgressReward(2.0), PriorLogProbReward(prior, 0.5)))
+    torch.manual_seed(0)
+    rollout = with_prior.rollout(3)
+    start = rollout[:, 0].select("state", "goal_state")
+    td, expected_progress = plain.reset(start.clone()), []
+    from torchrl.envs.utils import step_mdp
+
+    for t in range(3):
+        td = plain.step(td.set("action", rollout["action"][:, t]))
+        expected_progress.append(td["next", "reward"].squeeze(-1))
+        td = step_mdp(td)
+    with torch.no_grad():  # P's log-probabilities of the actions taken, its hidden state carried
+        hidden, prev, log_p = None, torch.full((5,), ddn.start_token), []
+        for t in range(3):
+            logits, hidden = ddn.propose(rollout["state"][:, t], prev, rollout["goal_state"][:, t], hidden)
+            prev = rollout["action"][:, t]
+            log_p.append(torch.log_softmax(logits, -1).gather(-1, prev[:, None]).squeeze(-1))
+    expected = torch.stack(expected_progress, -1) + 0.5 * torch.stack(log_p, -1)
+    assert torch.allclose(rollout["next", "reward"].squeeze(-1), expected, atol=1e-5)

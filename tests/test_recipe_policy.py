@@ -26,9 +26,10 @@ def run_recipe(run_dir: Path, cache_root: Path, *overrides: str, timeout=600):
 
 
 @pytest.mark.slow
-def test_policy_recipe_smoke_run(tmp_path):
+@pytest.mark.parametrize("reward", ["progress", "likelihood"])
+def test_policy_recipe_smoke_run(tmp_path, reward):
     run_dir = tmp_path / "run"
-    proc = run_recipe(run_dir, tmp_path / "cache")
+    proc = run_recipe(run_dir, tmp_path / "cache", f"env.reward={reward}")
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     results = json.loads((run_dir / "results.json").read_text())
     assert results["windows"] == 24 and results["reward_scale"] > 0

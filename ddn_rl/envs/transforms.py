@@ -39,7 +39,7 @@ from torchrl.envs.transforms import Transform
 
 from ddn_rl.envs.latent import squared_distance
 
-__all__ = ["GoalProgressReward", "mean_start_distance"]
+__all__ = ["GoalProgressReward", "PriorLogProbReward", "likelihood_prior_weight", "mean_start_distance"]
 
 
 class GoalProgressReward(Transform):
@@ -73,6 +73,60 @@ class GoalProgressReward(Transform):
 
     def transform_reward_spec(self, reward_spec):
         return reward_spec
+
+
+class PriorLogProbReward(Transform):
+    """``reward += weight · log P(action | state, prev_action, goal_state; P's recurrent state)``.
+
+    With :class:`GoalProgressReward` before it and ``weight`` from :func:`likelihood_prior_weight`, an
+    episode's return is the beam planner's ``score="likelihood"`` (``Σ log P - ||x_T - x_g||² / (2σ²)``)
+    divided by ``w · scale``, up to a constant of the query: the plans with the highest return are the
+    likelihood's best. P's recurrent state travels with the env: put ``recurrent_state_primer(prior)``
+    (which zeroes it at each reset) before this transform; each step writes P's next state.
+
+    Args:
+        prior: ``ddn.action_prior_module()`` (:class:`~ddn_rl.modules.ActionPrior`).
+        weight: multiplies ``log P`` (nats).
+        action_ids: maps the env's action to ids (default: the action as int64; give
+            ``env.action_ids`` for a one-hot or logits env).
+    """
+
+    def __init__(self, prior, weight: float = 1.0, action_ids=None, reward_key="reward"):
+        weight = float(weight)
+        if not (weight >= 0 and weight != float("inf")):
+            raise ValueError(f"PriorLogProbReward: weight must be a finite number >= 0, got {weight!r}")
+        super().__init__(in_keys=list(prior.in_keys), out_keys=[reward_key])
+        self.prior = prior
+        self.weight = weight
+        self.action_ids = action_ids
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        inputs = tensordict.select(*self.prior.in_keys, strict=False).copy()
+        with torch.no_grad():
+            out = self.prior(inputs)
+        action = tensordict.get("action")
+        ids = self.action_ids(action) if self.action_ids is not None else action.to(torch.int64)
+        log_p = torch.log_softmax(out.get(self.prior.out_keys[0]), -1).gather(-1, ids.unsqueeze(-1))
+        next_tensordict.set(self.out_keys[0], next_tensordict.get(self.out_keys[0]) + self.weight * log_p)
+        next_tensordict.set(self.prior.recurrent_state_key, out.get(("next", self.prior.recurrent_state_key)))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict
+
+    def transform_reward_spec(self, reward_spec):
+        return reward_spec
+
+
+def likelihood_prior_weight(ddn, scale: float) -> float:
+    """The ``weight`` of :class:`PriorLogProbReward` after ``GoalProgressReward(scale)`` that makes the return
+    the likelihood plan score over ``w · scale``, with ``w = 1 / (2σ²)`` T's calibrated final goal weight
+    (``σ² = 1`` when the model is not calibrated, as the planners take it)."""
+    variance = ddn.goal_variance_for(0) or 1.0
+    return 1.0 / ((0.5 / variance) * float(scale))
 
 
 def mean_start_distance(env, queries: int = 1024, seed: int = 0) -> float:
