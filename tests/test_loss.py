@@ -282,6 +282,26 @@ def test_goal_contrast_ranks_the_true_plan_against_near_misses():
     assert bool((differ == 1).all())  # each negative changes exactly one step
 
 
+def test_action_contrast_is_the_cross_entropy_of_the_true_action_over_every_action():
+    ddn, batch = make_ddn(), make_batch()
+    out = DDNLoss(ddn, action_contrast_weight=2.0)(batch)
+    x = ddn.encode(batch["observation"][:, 0])
+    targets = ddn.encode(batch["next", "observation"])
+    states = torch.cat([x[:, None], targets[:, :-1]], 1)
+    every = ddn.action_embedding.all_actions()
+    ce = 0.0
+    for t in range(T):  # by hand: every action's prediction from the observed state, scored against the next one
+        pred = torch.stack([ddn.forward_dynamics(states[:, t], every[a].expand(B, -1)).mean for a in range(ddn.num_actions)], 1)
+        logits = -0.5 * (pred - targets[:, t, None]).pow(2).sum(-1)
+        ce = ce + F.cross_entropy(logits, batch["action"][:, t])
+    assert torch.allclose(out["loss_action_contrast"], 2.0 * ce / T, atol=1e-5)
+    assert 0.0 <= float(out["action_contrast_accuracy"]) <= 1.0
+    assert grad_norm(out["loss_action_contrast"], ddn.forward_dynamics.parameters()) > 0
+    sampled = DDNLoss(ddn, action_contrast_weight=1.0, action_contrast_negatives=2)(batch)["loss_action_contrast"]
+    assert torch.isfinite(sampled) and grad_norm(sampled, ddn.state_encoder.parameters()) > 0
+    assert "loss_action_contrast" not in DDNLoss(ddn).out_keys
+
+
 def test_latent_regulariser_penalises_a_collapsed_encoder():
     ddn, batch = make_ddn(), make_batch()
     out = DDNLoss(ddn, latent_reg_weight=1.0)(batch)
@@ -293,7 +313,8 @@ def test_latent_regulariser_penalises_a_collapsed_encoder():
 
 
 @pytest.mark.parametrize("key,value", [("rollout_weight", -1.0), ("goal_contrast_weight", float("inf")),
-                                       ("goal_contrast_negatives", 0), ("latent_reg_weight", "x")])
+                                       ("goal_contrast_negatives", 0), ("latent_reg_weight", "x"),
+                                       ("action_contrast_weight", -0.5), ("action_contrast_negatives", -1)])
 def test_new_options_are_checked(key, value):
     with pytest.raises(ValueError, match=f"model.loss.{key}"):
         DDNLoss(make_ddn(), **{key: value})

@@ -43,6 +43,12 @@ each is worth is measured in docs/results.md):
   ``log N(x_g; x̂_T, I)`` of the ``1 + K`` rollouts. It is the goal term of the likelihood plan score,
   trained to rank plans, and it cannot be met by a collapsed latent space (every plan would tie).
   Diagnostic ``goal_contrast_accuracy``: how often the true plan ranks first.
+- ``loss_action_contrast`` (``action_contrast_weight``, ``action_contrast_negatives`` = K, 0 = every
+  action): one step at a time on the observed transitions ``f(o_t) -> f(o_{t+1})``, the true action's
+  prediction must explain the next state better than the other actions': cross-entropy over
+  ``log N(f(o_{t+1}); T(f(o_t), g(a)), I)`` of the true action and K others. It is T read as a
+  classifier of what happened between two observations, which is how walkthrough planning (Algorithm 2)
+  and the last step of a plan use it. Diagnostic ``action_contrast_accuracy``.
 - ``loss_latent_reg`` (``latent_reg_weight``): :func:`variance_covariance_penalty` on the encoded
   states, an anti-collapse term that lets T's loss carry weight (``alpha``) without shrinking f.
 
@@ -173,6 +179,9 @@ class DDNLoss(LossModule):
         goal_contrast_negatives: negative plans per window for the goal contrast.
         latent_reg_weight: weight of ``loss_latent_reg``, the variance/covariance penalty on encoded
             states that keeps f from collapsing (0: off).
+        action_contrast_weight: weight of ``loss_action_contrast``, the one-step contrast of the
+            true action's prediction against other actions' on observed transitions (0: off).
+        action_contrast_negatives: other actions per transition for the action contrast (0: all).
         diagnostics: compute the non-loss entries (accuracies, latent error and statistics).
     """
 
@@ -200,7 +209,8 @@ class DDNLoss(LossModule):
 
     OPTIONS = (
         "alpha", "prior_weight", "reconstruction_weight", "action_input", "state_input", "detach_target",
-        "rollout_weight", "goal_contrast_weight", "goal_contrast_negatives", "latent_reg_weight", "diagnostics",
+        "rollout_weight", "goal_contrast_weight", "goal_contrast_negatives", "latent_reg_weight",
+        "action_contrast_weight", "action_contrast_negatives", "diagnostics",
     )
 
     def __init__(
@@ -217,6 +227,8 @@ class DDNLoss(LossModule):
         goal_contrast_weight: float = 0.0,
         goal_contrast_negatives: int = 16,
         latent_reg_weight: float = 0.0,
+        action_contrast_weight: float = 0.0,
+        action_contrast_negatives: int = 0,
         diagnostics: bool = True,
     ) -> None:
         super().__init__()
@@ -224,7 +236,7 @@ class DDNLoss(LossModule):
         weights = {
             "alpha": alpha, "prior_weight": prior_weight, "reconstruction_weight": reconstruction_weight,
             "rollout_weight": rollout_weight, "goal_contrast_weight": goal_contrast_weight,
-            "latent_reg_weight": latent_reg_weight,
+            "latent_reg_weight": latent_reg_weight, "action_contrast_weight": action_contrast_weight,
         }
         for name, value in weights.items():
             if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
@@ -233,6 +245,8 @@ class DDNLoss(LossModule):
                 raise ValueError(f"model.loss.{name}: must be finite, got {value!r}")
         if isinstance(goal_contrast_negatives, bool) or not isinstance(goal_contrast_negatives, int) or goal_contrast_negatives < 1:
             raise ValueError(f"model.loss.goal_contrast_negatives: must be an integer >= 1, got {goal_contrast_negatives!r}")
+        if isinstance(action_contrast_negatives, bool) or not isinstance(action_contrast_negatives, int) or action_contrast_negatives < 0:
+            raise ValueError(f"model.loss.action_contrast_negatives: must be an integer >= 0 (0: every action), got {action_contrast_negatives!r}")
         if action_input not in ACTION_INPUTS:
             raise ValueError(f"model.loss.action_input: {action_input!r} is not one of {list(ACTION_INPUTS)}")
         if state_input not in STATE_INPUTS:
@@ -251,6 +265,8 @@ class DDNLoss(LossModule):
         self.goal_contrast_weight = float(goal_contrast_weight)
         self.goal_contrast_negatives = int(goal_contrast_negatives)
         self.latent_reg_weight = float(latent_reg_weight)
+        self.action_contrast_weight = float(action_contrast_weight)
+        self.action_contrast_negatives = int(action_contrast_negatives)
         self.diagnostics = diagnostics
 
     @classmethod
@@ -287,6 +303,8 @@ class DDNLoss(LossModule):
                 keys.append("loss_rollout")
             if self.goal_contrast_weight > 0:
                 keys.append("loss_goal_contrast")
+            if self.action_contrast_weight > 0:
+                keys.append("loss_action_contrast")
         if self.ddn.conjugate_dynamics is not None:
             keys.insert(0, "loss_action_prior")
         if self.latent_reg_weight > 0:
@@ -304,6 +322,8 @@ class DDNLoss(LossModule):
             keys += ["latent_error", "latent_error_relative"]
         if has_t and self.goal_contrast_weight > 0:
             keys.append("goal_contrast_accuracy")
+        if has_t and self.action_contrast_weight > 0:
+            keys.append("action_contrast_accuracy")
         return keys + ["latent_std", "latent_pairwise_distance", "latent_norm"]
 
     @property
@@ -397,6 +417,32 @@ class DDNLoss(LossModule):
         loss = F.cross_entropy(logits, target)
         return loss, (logits.detach().argmax(-1) == 0).float().mean()
 
+    def _action_contrast(self, start: torch.Tensor, action: torch.Tensor, targets: torch.Tensor):
+        """Which action explains each observed transition: cross-entropy of the true action among ``1 + K``.
+
+        The transitions are ``f(o_t) -> f(o_{t+1})`` (``x_0`` = the start state, then the targets); each
+        action ``a`` is scored by ``log N(f(o_{t+1}); T(f(o_t), g(a)), I)`` = ``-½‖T(f(o_t), g(a)) − f(o_{t+1})‖²``.
+        With K = 0 every action of the vocabulary competes; else K other actions drawn uniformly
+        (never the true one). Returns ``(loss, accuracy of the true action ranking first)``.
+        """
+        ddn = self.ddn
+        b, horizon = action.shape
+        num, k = ddn.num_actions, self.action_contrast_negatives
+        states = torch.cat([start[:, None], targets[:, :-1]], 1).reshape(b * horizon, -1)  # [N, L]
+        true = action.reshape(-1)
+        if k == 0 or k >= num - 1:
+            candidates = torch.arange(num, device=action.device).expand(true.shape[0], num)
+            target = true
+        else:
+            shift = torch.randint(1, num, (true.shape[0], k), device=action.device)
+            candidates = torch.cat([true[:, None], (true[:, None] + shift) % num], 1)  # the truth first
+            target = torch.zeros_like(true)
+        width = candidates.shape[1]
+        pred = ddn.forward_dynamics(states[:, None].expand(-1, width, -1), ddn.embed(candidates)).mean  # [N, C, L]
+        logits = -0.5 * (pred - targets.reshape(b * horizon, 1, -1)).pow(2).sum(-1)
+        loss = F.cross_entropy(logits, target)
+        return loss, (logits.detach().argmax(-1) == target).float().mean()
+
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Compute the loss entries and diagnostics of a ``[B, T]`` window batch.
@@ -451,6 +497,9 @@ class DDNLoss(LossModule):
         if world_model is not None and self.goal_contrast_weight > 0:
             contrast, contrast_acc = self._goal_contrast(start, action, goal_state)
             out["loss_goal_contrast"] = self.goal_contrast_weight * contrast
+        if world_model is not None and self.action_contrast_weight > 0:
+            action_contrast, action_contrast_acc = self._action_contrast(start, action, targets)
+            out["loss_action_contrast"] = self.action_contrast_weight * action_contrast
         if self.latent_reg_weight > 0:
             encoded = [start, goal_state] + ([targets.flatten(0, 1)] if targets is not None else [])
             out["loss_latent_reg"] = self.latent_reg_weight * variance_covariance_penalty(torch.cat(encoded))
@@ -476,5 +525,7 @@ class DDNLoss(LossModule):
                     out["latent_error_relative"] = err / spread.clamp_min(1e-12)
                 if world_model is not None and self.goal_contrast_weight > 0:
                     out["goal_contrast_accuracy"] = contrast_acc
+                if world_model is not None and self.action_contrast_weight > 0:
+                    out["action_contrast_accuracy"] = action_contrast_acc
                 out.update(latent_statistics(start))
         return TensorDict(out, batch_size=[])
