@@ -26,6 +26,8 @@ loss:                    # DDNLoss options (docs/results.md: each default measur
   goal_contrast_weight: 1.0  # the true plan must reach the goal better than near misses (T's goal term, trained to rank)
   goal_contrast_negatives: 16
   latent_reg_weight: 0.0   # variance/covariance anti-collapse penalty on f's states
+  action_contrast_weight: 0.0  # T as a classifier of observed transitions: the true action explains f(o_{t+1}) best
+  action_contrast_negatives: 0  # other actions per transition (0: all)
   diagnostics: true
 planner:                 # build_planner(ddn, horizon, **planner)
   type: beam

@@ -25,6 +25,8 @@ loss:
   goal_contrast_weight: 0.0
   goal_contrast_negatives: 16
   latent_reg_weight: 0.0
+  action_contrast_weight: 0.0  # T as a classifier of observed transitions: the true action explains f(o_{t+1}) best
+  action_contrast_negatives: 0  # other actions per transition (0: all)
   diagnostics: true
 planner:
   type: beam
