@@ -3,8 +3,10 @@
     python benchmarks/ddn_replan.py CKPT --features standin_v2 --split val \
         --planner score=likelihood,goal_term=final,beam_width=50
 
-Prints one JSON line per planner (SR / mAcc / mIoU / first / last step, %). The weights are untouched:
-this separates what the search adds from what training adds.
+Prints one JSON line per planner (SR / mAcc / mIoU / first / last step, %); ``--walkthrough`` adds
+one line with the walkthrough (Algorithm 2) pairwise accuracy and Hamming distance of the checkpoint's
+own ordering and, for comparison, of the ordering by latent proximity in the same latent space (the
+w/o-T rule). The weights are untouched: this separates what the search adds from what training adds.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ def main(argv=None):
     parser.add_argument("--split", default="val", choices=["val", "test"])
     parser.add_argument("--planner", action="append", default=[], help="comma-separated key=value planner options")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--walkthrough", action="store_true", help="also score walkthrough planning")
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
 
@@ -31,7 +34,7 @@ def main(argv=None):
     torch.set_num_threads(args.threads)
     from ddn_rl.data.curation import CurationConfig
     from ddn_rl.data.dataset import CrossTaskPlanning
-    from ddn_rl.evaluation.evaluate import collect_plans, evaluate_planning
+    from ddn_rl.evaluation.evaluate import collect_plans, evaluate_planning, evaluate_walkthrough
     from ddn_rl.training.checkpoint import load_system
 
     system = load_system(args.checkpoint)
@@ -44,6 +47,18 @@ def main(argv=None):
         m = evaluate_planning(collect_plans(system, data), n_resamples=100)["metrics"]
         row = {"checkpoint": args.checkpoint, "split": args.split, "planner": system.config["planner"],
                **{k: round(100 * float(m[k]), 2) for k in ("success_rate", "mean_accuracy", "miou", "first_step_accuracy", "last_step_accuracy")}}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    if args.walkthrough:
+        from ddn_rl.planners.walkthrough import WalkthroughPlanner
+
+        row = {"checkpoint": args.checkpoint, "split": args.split, "walkthrough": {}}
+        for name, planner in (("own", None), ("latent_proximity", WalkthroughPlanner(system.ddn, mode="no_t"))):
+            system.__dict__["_walkthrough"] = planner  # None: the system's own (rebuilt lazily)
+            m = evaluate_walkthrough(system, data, n_resamples=100)["metrics"]
+            row["walkthrough"][name] = {"pairwise_accuracy": round(100 * float(m["pairwise_accuracy"]), 2),
+                                        "hamming_distance": round(float(m["hamming_distance"]), 3)}
+        system.__dict__["_walkthrough"] = None
         rows.append(row)
         print(json.dumps(row), flush=True)
     if args.out:

@@ -1,6 +1,7 @@
 # Dual Dynamics Network, this project's default: the paper's architecture (128-d latents, 128 units, 2-layer
-# GRU prior, alpha = 0.001), P trained on T's own rollout states, T's goal term trained to rank plans, and
-# plans scored by their likelihood under the model. The paper's exact setting is model=ddn_paper.
+# GRU prior, alpha = 0.001) with a residual T, P trained on T's own rollout states, T's goal term trained to
+# rank plans, T trained to tell which action explains each observed transition, and plans scored by their
+# likelihood under the model. The paper's exact setting is model=ddn_paper.
 name: ddn
 latent_dim: 128
 hidden_dim: 128          # hidden units of f and T
@@ -8,7 +9,7 @@ encoder_layers: 2        # linear layers of f
 forward_layers: 2        # linear layers of T
 activation: relu
 learned_variance: false  # T's Gaussian: fixed unit variance (L_T = squared error) or learned
-residual: false          # T predicts x + delta instead of x'
+residual: true           # T predicts x + delta(x, a) instead of x' (the paper: false; docs/results.md)
 prior_hidden: 128        # GRU units of P
 prior_layers: 2
 decoder_layers: 1        # linear layers of h
@@ -26,7 +27,7 @@ loss:                    # DDNLoss options (docs/results.md: each default measur
   goal_contrast_weight: 1.0  # the true plan must reach the goal better than near misses (T's goal term, trained to rank)
   goal_contrast_negatives: 16
   latent_reg_weight: 0.0   # variance/covariance anti-collapse penalty on f's states
-  action_contrast_weight: 0.0  # T as a classifier of observed transitions: the true action explains f(o_{t+1}) best
+  action_contrast_weight: 1.0  # T as a classifier of observed transitions: the true action explains f(o_{t+1}) best
   action_contrast_negatives: 0  # other actions per transition (0: all)
   diagnostics: true
 planner:                 # build_planner(ddn, horizon, **planner)
