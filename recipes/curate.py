@@ -1,10 +1,12 @@
-"""Curate CrossTask procedure-planning windows for one horizon; print the report and the cache location.
+"""Curate procedure-planning windows (CrossTask, COIN, NIV) for one horizon; print the report and the cache location.
 
     python recipes/curate.py                              # PDPP split, T=3, 105 actions, stand-in features
     python recipes/curate.py horizon=6 data.split=plate   # any curation option (configs/data/default.yaml)
     python recipes/curate.py data=schema                  # a preset: SCHEMA's split, rounding and window
     python recipes/curate.py data=pdpp count_only=true    # window counts from the annotations alone (no features)
     python recipes/curate.py data=real data.features_root=/data/crosstask   # the real features
+    python recipes/curate.py data=coin data.annotations_root=/data/coin     # COIN (the folder holding COIN.json)
+    python recipes/curate.py data=niv data.annotations_root=/data/niv       # NIV (the folder holding csvs/)
 
 All splits (train, val, test) are curated at once into one cache entry keyed by every option, the
 horizon, the annotations and the feature source; a second run with the same options loads it.
@@ -38,11 +40,11 @@ def run(cfg: DictConfig) -> None:
 
     t0 = time.perf_counter()
     if cfg.get("count_only", False):
-        from ddn_rl.data.annotations import load_crosstask
         from ddn_rl.data.curation import CurationConfig, count_windows
+        from ddn_rl.data.releases import load_release
 
         config = CurationConfig.from_mapping(cfg.data)
-        counts = count_windows(load_crosstask(config.annotations_root), config, int(cfg.horizon))
+        counts = count_windows(load_release(config), config, int(cfg.horizon))
         print("windows (annotations only, every video counted as having features): "
               + ", ".join(f"{k}={v}" for k, v in counts.items()) + f" (T={cfg.horizon})")
         return

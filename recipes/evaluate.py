@@ -93,12 +93,12 @@ def make_test_data(cfg: DictConfig, checkpoint: Path, payload):
 
 def window_info(data, outcome):
     """Per window: task, video id, step positions and seconds (None when they cannot be matched)."""
-    from ddn_rl.data.annotations import load_crosstask
     from ddn_rl.data.curation import describe_windows
     from ddn_rl.data.feature_sources import make_feature_source
+    from ddn_rl.data.releases import load_release
 
     config = data.curation_config
-    release = load_crosstask(config.annotations_root)
+    release = load_release(config)
     source = make_feature_source(config, release) if config.missing_features == "skip" else None
     rows = describe_windows(release, config, data.horizon, data.split, source)
     if len(rows) != data.num_windows or (outcome.video is not None and

@@ -23,3 +23,9 @@ keep_frames: false        # also store the un-reduced frames as observation_fram
 video_fraction: 1.0       # keep this share of each task's videos (fixed nested subset; benchmarks)
 max_videos: null          # keep at most this many videos (same fixed order; smoke runs)
 cache_root: null          # where curated datasets are cached; null = $DDN_RL_CACHE or ~/.cache/ddn_rl
+# Other datasets and feature layouts (docs/data.md: COIN, NIV, S3D features); data=coin and data=niv set them.
+# There: split official | pdpp | p3iv | random (COIN), pdpp | schema | p3iv | random (NIV); vocabulary 778 (COIN)
+# | 48 (NIV); time_rounding also floor (int(): SCHEMA and P3IV on COIN/NIV); features also s3d (any dataset).
+dataset: crosstask        # crosstask | coin (the folder holding COIN.json) | niv (the folder holding csvs/)
+split_root: null          # coin/niv: the folder holding the peers' split files; null = annotations_root
+feature_dim: null         # features=s3d only: width of one second of S3D features; null = 512

@@ -35,6 +35,7 @@ import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable, ClassVar
 
 logger = logging.getLogger(__name__)
 
@@ -43,7 +44,7 @@ VENDORED_ROOT = Path(__file__).resolve().parent.parent / "assets" / "crosstask"
 
 
 class AnnotationError(ValueError):
-    """A CrossTask release file is missing or malformed; the message names the file (and line)."""
+    """An annotation file (CrossTask, COIN, NIV) is missing or malformed; the message names the file (and line or key)."""
 
 
 @dataclass(frozen=True)
@@ -109,6 +110,15 @@ class CrossTaskRelease:
     actions_105: dict[str, int]
     split_files: dict[str, Path] = field(default_factory=dict)
 
+    dataset: ClassVar[str] = "crosstask"
+    #: ``vocabulary`` option -> how its ids are made: ``actions_105`` ("map") or the task steps in order ("steps")
+    vocabulary_kinds: ClassVar[dict[int, str]] = {105: "map", 133: "steps"}
+
+    @property
+    def action_map(self) -> dict[str, int]:
+        """The map of the ``'map'`` vocabulary (105): ``actions_105``."""
+        return self.actions_105
+
     @property
     def num_segments(self) -> int:
         return sum(len(v.segments) for v in self.videos)
@@ -160,6 +170,84 @@ class CrossTaskRelease:
         h.update(json.dumps(self.actions_105, sort_keys=True).encode())
         for name in sorted(self.split_files):
             h.update(name.encode() + self.split_files[name].read_bytes())
+        return h.hexdigest()[:16]
+
+
+#: Reads a split's two list files (train, test) into ``{"train": [(task, vid)], "test": [...]}``.
+SplitReader = Callable[[Path, Path], dict[str, list[tuple[str, str]]]]
+
+
+@dataclass
+class AnnotatedRelease:
+    """A parsed COIN or NIV release: what curation reads from any release, as from :class:`CrossTaskRelease`.
+
+    ``videos`` are sorted by (task order, video id); their position is the stable ``episode`` id.
+    ``vocabulary_kinds``: ``{size: "steps" | "map"}`` (task steps in task order, or ``action_map``'s ids).
+    ``split_files``: split name -> the files it is read from (train, test); ``split_readers`` parse them.
+    ``notes``: counts of what parsing left out (e.g. videos without segments), added to the report.
+    """
+
+    dataset: str
+    root: Path
+    tasks: dict[str, Task]
+    videos: list[VideoAnnotation]
+    action_map: dict[str, int]
+    vocabulary_kinds: dict[int, str]
+    split_files: dict[str, tuple[Path, ...]] = field(default_factory=dict)
+    split_readers: dict[str, SplitReader] = field(default_factory=dict)
+    fixed_splits: dict[str, dict[str, list[tuple[str, str]]]] = field(default_factory=dict)
+    missing_splits: dict[str, str] = field(default_factory=dict)
+    notes: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def num_segments(self) -> int:
+        return sum(len(v.segments) for v in self.videos)
+
+    @property
+    def task_ids(self) -> list[str]:
+        """Task ids in release order; ``task_ids.index(t)`` is the ``task`` index used in batches."""
+        return list(self.tasks)
+
+    def step_name(self, task: str, step: int) -> str:
+        return self.tasks[task].steps[step - 1]
+
+    def split_lists(self, name: str) -> dict[str, list[tuple[str, str]]]:
+        """The ``train``/``test`` (task, vid) lists of split ``name`` (read from its files, or fixed by the release)."""
+        if name in self.fixed_splits:
+            lists = self.fixed_splits[name]
+        elif name in self.split_files:
+            lists = self.split_readers[name](*self.split_files[name])
+        else:
+            hint = self.missing_splits.get(name, "")
+            raise AnnotationError(f"no split files for {name!r} of {self.dataset} {hint}".rstrip())
+        both = set(lists["train"]) & set(lists["test"])
+        if both:
+            where = ", ".join(map(str, self.split_files.get(name, (self.root,))))
+            raise AnnotationError(f"{where}: {len(both)} videos are in both train and test, e.g. {sorted(both)[0]}")
+        return lists
+
+    def order_fingerprint(self) -> str:
+        """A hash of the annotation rows' file order (part of the cache key of ``segment_order='file'``)."""
+        h = hashlib.sha256()
+        for v in self.videos:
+            if v.file_order is not None:
+                h.update(f"{v.task}|{v.vid}|{','.join(map(str, v.file_order))}\n".encode())
+        return h.hexdigest()[:16]
+
+    def fingerprint(self) -> str:
+        """A hash of everything curation reads from the release (tasks, segments, action map, split files)."""
+        h = hashlib.sha256(f"dataset|{self.dataset}\n".encode())
+        for t in self.tasks.values():
+            h.update(f"T|{t.id}|{t.name}|{'|'.join(t.steps)}\n".encode())
+        for v in self.videos:
+            h.update(f"V|{v.task}|{v.vid}|".encode())
+            h.update(";".join(f"{s.step},{s.start!r},{s.end!r}" for s in v.segments).encode() + b"\n")
+        h.update(json.dumps(self.action_map, sort_keys=True).encode())
+        for name in sorted(self.fixed_splits):
+            h.update(f"F|{name}|".encode() + json.dumps(self.fixed_splits[name], sort_keys=True).encode())
+        for name in sorted(self.split_files):
+            for path in self.split_files[name]:
+                h.update(name.encode() + path.read_bytes())
         return h.hexdigest()[:16]
 
 

@@ -1,4 +1,4 @@
-"""Curation of CrossTask videos into procedure-planning trajectories: every protocol option, named.
+"""Curation of annotated videos (CrossTask, COIN, NIV) into procedure-planning trajectories: every protocol option, named.
 
 A planning *window* is ``T`` consecutive annotated steps of one video. Curation stores each kept
 video's step sequence **once**, as a trajectory of rows ``k = 0 … n-1`` (``observation`` = the
@@ -83,10 +83,12 @@ class ObservationWindow:
     frames: int
     anchor: str
     reduce: str
+    #: width of one second of features (3200: CrossTask's; 512: the S3D embeddings of ``features='s3d'``)
+    feature_dim: int = dataclasses.field(default=FEATURE_DIM, repr=False)
 
     @property
     def obs_dim(self) -> int:
-        return FEATURE_DIM * (self.frames if self.reduce == "concat" else 1)
+        return self.feature_dim * (self.frames if self.reduce == "concat" else 1)
 
     def before_seconds(self, start: int | np.ndarray) -> np.ndarray:
         base = {"inside": 0, "pdpp": 0, "center": -(self.frames // 2), "outside": -self.frames}[self.anchor]
@@ -111,7 +113,7 @@ class ObservationWindow:
         return np.clip(secs, 0, num_seconds - 1)
 
     def reduce_frames(self, frames: np.ndarray) -> np.ndarray:
-        """``[..., frames, 3200]`` -> ``[..., obs_dim]``."""
+        """``[..., frames, feature_dim]`` -> ``[..., obs_dim]``."""
         if self.reduce == "mean":
             return frames.mean(axis=-2, dtype=np.float32)
         if self.reduce == "max":
@@ -122,21 +124,32 @@ class ObservationWindow:
 #: Observation presets: name -> (frames, anchor, reduce).
 OBSERVATION_PRESETS = {"pdpp": (3, "inside", "mean"), "pdpp_release": (3, "pdpp", "mean"), "schema": (3, "center", "mean")}
 
+#: The datasets curation reads (``docs/data.md``): their split names and vocabularies.
+DATASETS = ("crosstask", "coin", "niv")
+DATASET_LABELS = {"crosstask": "CrossTask", "coin": "COIN", "niv": "NIV"}
+SPLIT_CHOICES = {
+    "crosstask": ("pdpp", "plate", "random"),
+    "coin": ("official", "pdpp", "p3iv", "random"),
+    "niv": ("pdpp", "schema", "p3iv", "random"),
+}
+VOCABULARY_CHOICES = {"crosstask": (105, 133), "coin": (778,), "niv": (48,)}
+#: Width of one second of the S3D video embeddings of ``features='s3d'`` unless ``feature_dim`` says otherwise.
+S3D_DIM = 512
+
 _CHOICES = {
-    "split": ("pdpp", "plate", "random"),
-    "vocabulary": (105, 133),
-    "time_rounding": ("floor_ceil", "round", "round_half_even"),
+    "dataset": DATASETS,
+    "time_rounding": ("floor_ceil", "round", "round_half_even", "floor"),
     "segment_order": ("time", "file"),
     "observation": ("pdpp", "pdpp_release", "schema", "custom"),
     "anchor": ("inside", "pdpp", "center", "outside"),
     "reduce": ("mean", "concat", "max"),
     "short_video": ("drop", "pad"),
-    "features": ("standin", "real", "standin_v2"),
+    "features": ("standin", "real", "standin_v2", "s3d"),
     "missing_features": ("error", "skip"),
 }
 #: Keys of a ``data:`` mapping that are not curation options (read by the dataset, ignored here).
 NON_CURATION_KEYS = ("cache_root",)
-_PATH_KEYS = ("annotations_root", "features_root")
+_PATH_KEYS = ("annotations_root", "features_root", "split_root")
 
 
 @dataclass(frozen=True)
@@ -144,14 +157,21 @@ class CurationConfig:
     """Every protocol option of curation, with its default (``docs/data.md`` explains each).
 
     Attributes:
-        annotations_root: CrossTask release root (official layout); ``None`` = the vendored copy.
-        split: ``'pdpp'`` (PDPP's video lists, 1,943/805), ``'plate'`` (PlaTe/SCHEMA, 2,200/340,
-            test ⊂ videos_val.csv) or ``'random'`` (seeded 70/30 by video, stratified by task).
+        dataset: ``'crosstask'`` (default), ``'coin'`` (COIN.json) or ``'niv'`` (the NIV ``csvs/`` layout).
+        annotations_root: the annotations (CrossTask release root, the folder holding COIN.json, or the
+            NIV folder holding ``csvs/``); ``None`` = the vendored CrossTask copy (COIN and NIV are not shipped).
+        split: CrossTask: ``'pdpp'`` (PDPP's video lists, 1,943/805), ``'plate'`` (PlaTe/SCHEMA, 2,200/340,
+            test ⊂ videos_val.csv) or ``'random'`` (seeded 70/30 by video, stratified by task); COIN:
+            ``'official'`` (COIN.json's ``subset``), ``'pdpp'``, ``'p3iv'`` (also SCHEMA's) or ``'random'``;
+            NIV: ``'pdpp'``, ``'schema'``, ``'p3iv'`` or ``'random'`` (the peers' list files, read from ``split_root``).
+        split_root: the folder holding the peers' split files of COIN / NIV (``None``: ``annotations_root``).
         split_seed: seed of the ``random`` split and of the validation carve-out.
         val_fraction: share of each task's *train* videos moved to ``val`` (by video; test untouched).
-        vocabulary: ``105`` merged actions (``actions_105.json``) or the ``133`` task steps.
+        vocabulary: CrossTask: ``105`` merged actions (``actions_105.json``) or the ``133`` task steps;
+            COIN: ``778`` (COIN's step ids); NIV: ``48`` (its tasks' steps, in task order).
         time_rounding: ``'floor_ceil'`` (start = floor, end = ceil; PDPP, PlaTe), ``'round'`` (to the
-            nearest second, halves up) or ``'round_half_even'`` (``np.round``: halves to even; SCHEMA).
+            nearest second, halves up), ``'round_half_even'`` (``np.round``: halves to even; SCHEMA on
+            CrossTask) or ``'floor'`` (both truncated, ``int()``: SCHEMA and P3IV on COIN and NIV).
         segment_order: a video's steps in ``'time'`` order (sorted by start) or in the annotation
             file's row order (``'file'``; PDPP, SCHEMA: some files hold two annotation passes back to back).
         observation: window preset ``'pdpp'`` (3 s inside the step from its start / up to its end,
@@ -160,9 +180,11 @@ class CurationConfig:
         frames, anchor, reduce: the window of ``'custom'`` (must be unset for a preset).
         short_video: a video with fewer than ``T`` steps is ``'drop'``-ped or ``'pad'``-ded by
             repeating its first step (PDPP).
-        features: ``'standin'`` (the seeded renderer), ``'real'`` (``<features_root>/crosstask_features``)
-            or ``'standin_v2'`` (the object-state renderer, ``ddn_rl.data.standin_v2``).
-        features_root: root of the real features (required for ``features='real'``).
+        features: ``'standin'`` (the seeded renderer), ``'real'`` (``<features_root>/crosstask_features``),
+            ``'standin_v2'`` (the object-state renderer, ``ddn_rl.data.standin_v2``) or ``'s3d'`` (the
+            ``processed_data`` S3D files PDPP and SCHEMA distribute, ``ddn_rl.data.s3d``).
+        features_root: root of the real or S3D features (required for ``features='real'`` and ``'s3d'``).
+        feature_dim: width of one second of S3D features (``None``: 512); only with ``features='s3d'``.
         standin_seed: seed of the stand-in renderer (v1 or v2).
         missing_features: a video without a feature file is an ``'error'`` or is ``'skip'``-ped (reported).
         keep_frames: also store the un-reduced frames as ``observation_frames`` ``[frames, 3200]``.
@@ -171,6 +193,8 @@ class CurationConfig:
     """
 
     annotations_root: str | None = None
+    dataset: str = "crosstask"
+    split_root: str | None = None
     split: str = "pdpp"
     split_seed: int = 0
     val_fraction: float = 0.1
@@ -184,6 +208,7 @@ class CurationConfig:
     short_video: str = "drop"
     features: str = "standin"
     features_root: str | None = None
+    feature_dim: int | None = None
     standin_seed: int = 0
     missing_features: str = "error"
     keep_frames: bool = False
@@ -243,6 +268,18 @@ class CurationConfig:
                 continue
             if isinstance(value, bool) or value not in choices:
                 fail(key, f"{value!r} is not one of {', '.join(repr(c) for c in choices)}")
+        for key, per_dataset in (("split", SPLIT_CHOICES), ("vocabulary", VOCABULARY_CHOICES)):
+            value, choices = getattr(self, key), per_dataset[self.dataset]
+            if isinstance(value, bool) or value not in choices:
+                where = "" if self.dataset == "crosstask" else f" for dataset {self.dataset!r} (data={self.dataset} sets it)"
+                fail(key, f"{value!r} is not one of {', '.join(repr(c) for c in choices)}{where}")
+        if self.dataset != "crosstask":
+            if self.features == "real":
+                fail("features", f"'real' reads CrossTask's crosstask_features/<vid>.npy; {DATASET_LABELS[self.dataset]} "
+                                 "features are the S3D processed_data files (features: s3d) or a stand-in")
+            if self.annotations_root is None:
+                fail("annotations_root", f"required for dataset {self.dataset!r}: the folder holding "
+                                         f"{'COIN.json' if self.dataset == 'coin' else 'csvs/'} (its annotations are not shipped)")
         for key in ("split_seed", "standin_seed"):
             if not _is_int(getattr(self, key)):
                 fail(key, f"expected an integer, got {getattr(self, key)!r}")
@@ -270,13 +307,28 @@ class CurationConfig:
                               f"set {prefix}.observation=custom to choose the window yourself")
         if self.features == "real" and self.features_root is None:
             fail("features_root", "required when features is 'real' (the folder holding crosstask_features/)")
+        if self.features == "s3d" and self.features_root is None:
+            fail("features_root", "required when features is 's3d' (the folder holding processed_data/ or full_npy/)")
+        if self.feature_dim is not None:
+            if self.features != "s3d":
+                fail("feature_dim", f"only used with features 's3d' (features {self.features!r} are {FEATURE_DIM}-d)")
+            if not _is_int(self.feature_dim) or self.feature_dim < 1:
+                fail("feature_dim", f"expected null or an integer >= 1, got {self.feature_dim!r}")
 
     # ---- derived values --------------------------------------------------------------------------------
     def window(self) -> ObservationWindow:
         """The resolved observation window."""
+        dim = self.second_dim
         if self.observation == "custom":
-            return ObservationWindow(int(self.frames), self.anchor, self.reduce)
-        return ObservationWindow(*OBSERVATION_PRESETS[self.observation])
+            return ObservationWindow(int(self.frames), self.anchor, self.reduce, dim)
+        return ObservationWindow(*OBSERVATION_PRESETS[self.observation], dim)
+
+    @property
+    def second_dim(self) -> int:
+        """Width of one second of features: 3200, or the S3D width (``feature_dim``, default 512)."""
+        if self.features == "s3d":
+            return int(self.feature_dim) if self.feature_dim is not None else S3D_DIM
+        return FEATURE_DIM
 
     @property
     def obs_dim(self) -> int:
@@ -290,6 +342,10 @@ class CurationConfig:
         opts = self.to_dict()
         opts.pop("annotations_root")  # the release enters the key through its content fingerprint
         opts.pop("features_root")  # the real source enters through its fingerprint
+        opts.pop("split_root")  # the split files enter through the release's fingerprint
+        for key, default in (("dataset", "crosstask"), ("feature_dim", None)):
+            if opts[key] == default:
+                opts.pop(key)  # options added later: their defaults keep the cache keys written before them
         if self.segment_order == "time":
             opts.pop("segment_order")  # the default keeps the cache keys written before the option existed
         if self.features == "real":
@@ -340,23 +396,31 @@ class Vocabulary:
 
     @classmethod
     def build(cls, release: CrossTaskRelease, vocabulary: int) -> Vocabulary:
+        """The ids of ``vocabulary``: the release's task steps in task order (``'steps'``: CrossTask's 133,
+        NIV's 48) or its map of task steps to shared ids (``'map'``: CrossTask's 105, COIN's 778 step ids)."""
         ids: dict[tuple[str, int], int] = {}
-        if vocabulary == 133:
+        kinds = getattr(release, "vocabulary_kinds", {105: "map", 133: "steps"})
+        if kinds.get(vocabulary) == "steps":
             for task in release.tasks.values():
                 for k in range(1, task.num_steps + 1):
                     ids[(task.id, k)] = len(ids)
             size = len(ids)
-        else:
+        elif kinds.get(vocabulary) == "map":
+            action_map = getattr(release, "action_map", None)
+            action_map = release.actions_105 if action_map is None else action_map
             for task in release.tasks.values():
                 for k in range(1, task.num_steps + 1):
                     key = f"{task.id}_{k}"
-                    if key not in release.actions_105:
+                    if key not in action_map:
                         raise ConfigError(
-                            f"data.vocabulary: 105 needs an action id for task step {key!r}, which "
+                            f"data.vocabulary: {vocabulary} needs an action id for task step {key!r}, which "
                             f"{release.root}/actions_105.json (or the vendored map) lacks; use vocabulary 133"
                         )
-                    ids[(task.id, k)] = release.actions_105[key]
+                    ids[(task.id, k)] = action_map[key]
             size = max(ids.values()) + 1 if ids else 0
+        else:
+            raise ConfigError(f"data.vocabulary: {vocabulary!r} is not a vocabulary of this release "
+                              f"({release.root}; known: {', '.join(map(str, kinds))})")
         names: list[str | None] = [None] * size
         tasks: list[list[str]] = [[] for _ in range(size)]
         for (task, k), a in ids.items():
@@ -398,18 +462,27 @@ def _round_half_up(x: float) -> int:
     return int(math.floor(x + 0.5))
 
 
+def _task_seed(task: str) -> int:
+    """A task's part of the split seeds: its id when numeric (CrossTask, COIN), else a stable hash (NIV)."""
+    if task.isdigit():
+        return int(task)
+    return int.from_bytes(hashlib.blake2b(task.encode(), digest_size=4).digest(), "little")
+
+
 def assign_splits(release: CrossTaskRelease, config: CurationConfig) -> tuple[dict[str, list[VideoAnnotation]], dict]:
     """Videos of ``train``/``val``/``test`` (by video, never by window) and a note of what was left out."""
     videos = select_videos(release, config)
-    notes: dict[str, Any] = {"annotated_videos": len(release.videos), "selected_videos": len(videos)}
-    if config.split in ("pdpp", "plate"):
+    notes: dict[str, Any] = {"annotated_videos": len(release.videos), "selected_videos": len(videos),
+                             **getattr(release, "notes", {})}
+    if config.split != "random":  # a published list (CrossTask's vendored ones, the peers' files of COIN / NIV)
         lists = release.split_lists(config.split)
         where = {}
         for part in ("train", "test"):
             for key in lists[part]:
                 where[key] = part
         annotated = {(v.task, v.vid) for v in release.videos}
-        notes["split_file"] = str(release.split_files[config.split])
+        files = release.split_files.get(config.split, ())  # COIN's 'official' split is in COIN.json itself
+        notes["split_file"] = str(files) if isinstance(files, Path) else ", ".join(map(str, files)) or str(release.root)
         notes["listed_but_not_annotated"] = sum(1 for key in where if key not in annotated)
         notes["annotated_but_not_listed"] = sum(1 for key in annotated if key not in where)
         parts = {"train": [], "test": []}
@@ -423,7 +496,7 @@ def assign_splits(release: CrossTaskRelease, config: CurationConfig) -> tuple[di
         for v in videos:
             by_task[v.task].append(v)
         for task, vs in by_task.items():
-            rng = np.random.default_rng([config.split_seed, int(task), 7301])
+            rng = np.random.default_rng([config.split_seed, _task_seed(task), 7301])
             order = rng.permutation(len(vs))
             n_test = _round_half_up(RANDOM_TEST_FRACTION * len(vs))
             test = {int(i) for i in order[:n_test]}
@@ -435,7 +508,7 @@ def assign_splits(release: CrossTaskRelease, config: CurationConfig) -> tuple[di
         by_task[v.task].append(v)
     val_ids = set()
     for task, vs in by_task.items():
-        rng = np.random.default_rng([config.split_seed, int(task), 1009])
+        rng = np.random.default_rng([config.split_seed, _task_seed(task), 1009])
         n_val = _round_half_up(config.val_fraction * len(vs))
         val_ids.update(id(vs[int(i)]) for i in rng.permutation(len(vs))[:n_val])
     order = {id(v): i for i, v in enumerate(release.videos)}
@@ -457,6 +530,8 @@ def _boundaries(video: VideoAnnotation, rounding: str, order: str = "time") -> t
     ends = np.array([s.end for s in segments])
     if rounding == "round":
         return np.floor(starts + 0.5).astype(np.int64), np.floor(ends + 0.5).astype(np.int64)
+    if rounding == "floor":
+        return np.floor(starts).astype(np.int64), np.floor(ends).astype(np.int64)
     if rounding == "round_half_even":
         return np.round(starts).astype(np.int64), np.round(ends).astype(np.int64)
     return np.floor(starts).astype(np.int64), np.ceil(ends).astype(np.int64)
@@ -501,7 +576,7 @@ class _ObserveJob:
         clipped = np.stack([(secs < 0).any(-1), (secs >= n_sec).any(-1)], axis=-1)
         beyond = int(sum(seg.end > n_sec for seg in video.segments))
         uniq, inverse = np.unique(window.fit(secs, n_sec), return_inverse=True)
-        frames = self.source.read(video, uniq)[inverse.reshape(-1)].reshape(n, 2, window.frames, FEATURE_DIM)
+        frames = self.source.read(video, uniq)[inverse.reshape(-1)].reshape(n, 2, window.frames, window.feature_dim)
         return window.reduce_frames(frames), (frames if self.keep_frames else None), clipped, beyond
 
 
@@ -608,7 +683,7 @@ def storage_bytes(rows: int, window: ObservationWindow, keep_frames: bool) -> in
     """Bytes of one split's memory-mapped trajectories (``rows`` steps) and its window list."""
     per_row = 2 * window.obs_dim * 4 + 3 * 8 + 3 + 8  # observations, action/task/episode, done flags, start
     if keep_frames:
-        per_row += 2 * window.frames * FEATURE_DIM * 4
+        per_row += 2 * window.frames * window.feature_dim * 4
     return rows * per_row
 
 
@@ -704,7 +779,7 @@ def curate(
             ("next", "truncated"): torch.zeros((), dtype=torch.bool).expand(rows, 1),
         }
         if config.keep_frames:
-            shape = (rows, window.frames, FEATURE_DIM)
+            shape = (rows, window.frames, window.feature_dim)
             fields["observation_frames"] = torch.zeros((), dtype=torch.float32).expand(*shape)
             fields[("next", "observation_frames")] = torch.zeros((), dtype=torch.float32).expand(*shape)
         try:
@@ -791,11 +866,25 @@ def describe_protocol(config: CurationConfig) -> dict[str, str]:
         >>> describe_protocol(CurationConfig())["split"]
         "pdpp (PDPP's video lists: 1,943 train (val carved out by video) / 805 test)"
     """
+    random = f"random (seeded 70/30 by video, stratified by task, seed {config.split_seed})"
     split = {
-        "pdpp": "pdpp (PDPP's video lists: 1,943 train (val carved out by video) / 805 test)",
-        "plate": "plate (PlaTe/SCHEMA lists: 2,200 train (val carved out by video) / 340 test)",
-        "random": f"random (seeded 70/30 by video, stratified by task, seed {config.split_seed})",
-    }[config.split]
+        "crosstask": {
+            "pdpp": "pdpp (PDPP's video lists: 1,943 train (val carved out by video) / 805 test)",
+            "plate": "plate (PlaTe/SCHEMA lists: 2,200 train (val carved out by video) / 340 test)",
+        },
+        "coin": {
+            "official": "official (COIN.json's subset: training (val carved out by video) / testing)",
+            "pdpp": "pdpp (PDPP's lists coin_train_70.json / coin_test_30.json; val carved out of train by video)",
+            "p3iv": "p3iv (P3IV's lists, also SCHEMA's: coin_train.json / coin_valid.json; val carved out of train by video)",
+        },
+        "niv": {
+            "pdpp": "pdpp (PDPP's lists train70.json / test30.json; val carved out of train by video)",
+            "schema": "schema (SCHEMA's lists niv_train.json / niv_valid.json; val carved out of train by video)",
+            "p3iv": "p3iv (P3IV's niv_t3_datasplit.pth; val carved out of train by video)",
+        },
+    }[config.dataset].get(config.split, random)
+    if config.dataset != "crosstask":
+        split = f"{DATASET_LABELS[config.dataset]}, {split}"
     w = config.window()
     placement = {
         "inside": f"before = [start, start+{w.frames - 1}], after = [end-{w.frames}, end-1]",
@@ -804,15 +893,19 @@ def describe_protocol(config: CurationConfig) -> dict[str, str]:
         "outside": f"before = [start-{w.frames}, start-1], after = [end, end+{w.frames - 1}]",
     }[w.anchor]
     features = {"real": f"real CrossTask features ({config.features_root})", "standin": f"stand-in renderer (seed {config.standin_seed})",
-                "standin_v2": f"stand-in v2 renderer (seed {config.standin_seed})"}.get(config.features, config.features)
+                "standin_v2": f"stand-in v2 renderer (seed {config.standin_seed})",
+                "s3d": f"S3D processed_data features, {config.second_dim}-d per second ({config.features_root})",
+                }.get(config.features, config.features)
     subset = ""
     if config.video_fraction < 1.0 or config.max_videos is not None:
         subset = f"; subset: video_fraction={config.video_fraction}, max_videos={config.max_videos}"
+    vocabulary = {105: "merged actions", 133: "task-specific steps", 778: "COIN's step ids", 48: "NIV's task steps"}
     return {
         "split": split + subset,
-        "vocabulary": f"{config.vocabulary} ({'merged actions' if config.vocabulary == 105 else 'task-specific steps'})",
+        "vocabulary": f"{config.vocabulary} ({vocabulary[config.vocabulary]})",
         "time_rounding": {"floor_ceil": "floor start / ceil end", "round": "round to nearest, halves up",
-                          "round_half_even": "np.round (halves to even)"}[config.time_rounding],
+                          "round_half_even": "np.round (halves to even)", "floor": "floor start / floor end (int())",
+                          }[config.time_rounding],
         "segment_order": {"time": "sorted by start time", "file": "annotation file row order"}[config.segment_order],
         "observation": f"{config.observation}: {placement}, {w.reduce} of {w.frames} s ({w.obs_dim}-d)",
         "short_video": {"drop": "videos with fewer than T steps dropped",

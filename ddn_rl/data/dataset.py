@@ -71,7 +71,7 @@ from torchrl.data.replay_buffers.storages import TensorStorage
 from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter, Writer
 
 from ..utils.io import DiskSpaceError, atomic_write_json, is_no_space
-from .annotations import CrossTaskRelease, load_crosstask
+from .annotations import CrossTaskRelease
 from .cache import (
     META_FILE,
     REPORT_FILE,
@@ -88,6 +88,7 @@ from .cache import (
 )
 from .curation import (
     CURATION_VERSION,
+    DATASET_LABELS,
     SPLITS,
     ConfigError,
     CurationConfig,
@@ -98,6 +99,7 @@ from .curation import (
 from .feature_sources import make_feature_source
 from .features import FEATURE_DIM, FeatureSource
 from .queries import OFFLINE_RL_KEYS, offline_rl_entries
+from .releases import load_release
 from .samplers import WindowSampler
 
 logger = logging.getLogger(__name__)
@@ -128,7 +130,7 @@ def ensure_curated(
 ) -> Path:
     """The cache folder of ``(config, horizon)``, curating it first if no complete copy exists."""
     horizon = validate_horizon(horizon)
-    release = release if release is not None else load_crosstask(config.annotations_root)
+    release = release if release is not None else load_release(config)
     source = source if source is not None else make_feature_source(config, release)
     key_inputs = {
         "version": CURATION_VERSION,
@@ -140,11 +142,12 @@ def ensure_curated(
     }
     if config.segment_order == "file":  # the content then depends on the files' row order, which fingerprint() omits
         key_inputs["release_order"] = release.order_fingerprint()
-    path = resolve_cache_root(root) / "crosstask" / f"{source.name}-T{horizon}-{cache_key(key_inputs)}"
+    path = resolve_cache_root(root) / config.dataset / f"{source.name}-T{horizon}-{cache_key(key_inputs)}"
+    label = DATASET_LABELS[config.dataset]
     if is_complete(path):
-        logger.info("loading curated CrossTask windows from the cache %s", path)
+        logger.info("loading curated %s windows from the cache %s", label, path)
         return path
-    logger.info("curating CrossTask windows (T=%d, %s) into %s", horizon, source.describe(), path)
+    logger.info("curating %s windows (T=%d, %s) into %s", label, horizon, source.describe(), path)
 
     def build(tmp: Path) -> dict[str, Any]:
         report = curate(release, config, horizon, source, tmp, progress=progress)
@@ -169,6 +172,8 @@ def ensure_curated(
             "features_description": source.describe(),
             "keep_frames": config.keep_frames,
             "frames": config.window().frames,
+            "feature_dim": config.window().feature_dim,
+            "dataset": config.dataset,
             "splits": splits,
         }
         meta["layout"] = {split: split_layout(meta, split) for split in SPLITS}
@@ -210,8 +215,9 @@ def split_layout(meta: dict[str, Any], split: str) -> dict[str, dict[str, Any]]:
         "next/truncated.memmap": ("bool", [rows, 1]),
     }
     if meta["keep_frames"]:
-        layout["observation_frames.memmap"] = ("float32", [rows, meta["frames"], FEATURE_DIM])
-        layout["next/observation_frames.memmap"] = ("float32", [rows, meta["frames"], FEATURE_DIM])
+        width = meta.get("feature_dim", FEATURE_DIM)  # entries written before S3D features existed: 3200
+        layout["observation_frames.memmap"] = ("float32", [rows, meta["frames"], width])
+        layout["next/observation_frames.memmap"] = ("float32", [rows, meta["frames"], width])
     return {name: {"dtype": dtype, "shape": shape} for name, (dtype, shape) in layout.items()}
 
 
@@ -259,6 +265,7 @@ def _checked_meta(entry: Path, manifest: dict[str, Any], mode: str) -> dict[str,
         meta = json.loads(path.read_text())
         ints = [meta["obs_dim"], meta["horizon"], meta["frames"]]
         ints += [meta["splits"][s][k] for s in SPLITS for k in ("rows", "windows")]
+        ints += [meta["feature_dim"]] if "feature_dim" in meta else []
         ok = (all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in ints)
               and isinstance(meta["keep_frames"], bool) and isinstance(meta["layout"], dict))
     except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError):
@@ -447,7 +454,7 @@ class CrossTaskPlanning(BaseDatasetExperienceReplay):
     # ---- BaseDatasetExperienceReplay -------------------------------------------------------------------
     @property
     def data_path_root(self) -> Path:
-        return self.root / "crosstask"
+        return self.root / self.config.dataset
 
     @property
     def data_path(self) -> Path:

@@ -1,5 +1,5 @@
 """The feature source a :class:`~ddn_rl.data.curation.CurationConfig` asks for: real ``.npy`` features,
-the stand-in renderer (v1) or its second version (v2).
+the S3D ``processed_data`` files, the stand-in renderer (v1) or its second version (v2).
 
 It sits above :mod:`~ddn_rl.data.features` and the two renderers (which import ``features`` for the
 base class and the feature layout), so that ``features`` imports neither of them.
@@ -21,6 +21,11 @@ def make_feature_source(config, release: CrossTaskRelease) -> FeatureSource:
     """The feature source a :class:`~ddn_rl.data.curation.CurationConfig` asks for."""
     if config.features == "real":
         return NpyFeatureSource(config.features_root)
+    if config.features == "s3d":
+        from .s3d import S3DFeatureSource
+
+        return S3DFeatureSource(config.features_root, dim=config.second_dim,
+                                task_names={t.id: t.name for t in release.tasks.values()})
     if config.features == "standin_v2":
         from .standin_v2 import StandinV2FeatureSource  # imported when asked for: each renderer is large
 

@@ -1,0 +1,240 @@
+"""Parse COIN's annotation file (``COIN.json``, Tang et al., CVPR 2019) into an :class:`AnnotatedRelease`.
+
+COIN's documented layout::
+
+    {"database": {"<YouTube id>": {"recipe_type": 116, "class": "PractisePoleVault", "subset": "training",
+                                   "annotation": [{"id": "373", "segment": [21.0, 22.5], "label": "begin to run up"},
+                                                  ...],
+                                   "start": ..., "end": ..., "duration": ..., "video_url": ...}, ...}}
+
+``recipe_type`` is the task (180 of them), ``id`` the step (778, each belonging to one task), ``segment``
+its start and end in seconds (floats), ``subset`` COIN's own split. ``data.annotations_root`` is the
+folder holding ``COIN.json`` (or the file itself); COIN's annotations cannot be redistributed, so
+nothing of it ships with ddn_rl. A task's steps are its step ids in increasing order; the 778-action
+vocabulary is COIN's ``id - 1`` (what PDPP and SCHEMA train on).
+
+The peers' split files, read from ``data.split_root`` (default: the annotations folder), are lists of
+``{"<YouTube id>": <the COIN.json entry>}``: PDPP's ``coin_train_70.json`` / ``coin_test_30.json``
+(split ``pdpp``) and P3IV's ``coin_train.json`` / ``coin_valid.json`` (SCHEMA's copies, also named
+``p3iv_train_split.json`` / ``p3iv_test_split.json``; split ``p3iv``). Only their video ids and tasks
+are read: the annotations always come from ``COIN.json``.
+
+Every malformed input raises :class:`~ddn_rl.data.annotations.AnnotationError`, one line naming the
+file and the key (a truncated or damaged file: the line and column where the JSON breaks).
+
+Examples:
+    >>> import tempfile
+    >>> from ddn_rl.data.toy import write_toy_coin
+    >>> release = load_coin(write_toy_coin(tempfile.mkdtemp(), num_tasks=2, videos_per_task=4))
+    >>> len(release.tasks), len(release.videos), release.dataset
+    (2, 8, 'coin')
+    >>> task = release.tasks[release.videos[0].task]
+    >>> len(release.split_lists("official")["test"]) > 0, task.num_steps >= 1
+    (True, True)
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+from .annotations import (
+    AnnotatedRelease,
+    AnnotationError,
+    Segment,
+    Task,
+    VideoAnnotation,
+    _read_text,
+    _sorted_with_order,
+)
+
+logger = logging.getLogger(__name__)
+
+COIN_FILE = "COIN.json"
+SUBSETS = {"training": "train", "testing": "test"}
+#: split name -> the peers' (train, test) list files, in the order they are looked for
+PEER_SPLIT_FILES = {
+    "pdpp": [("coin_train_70.json", "coin_test_30.json")],
+    "p3iv": [("coin_train.json", "coin_valid.json"), ("p3iv_train_split.json", "p3iv_test_split.json")],
+}
+_WHERE = {"pdpp": "MCG-NJU/PDPP, dataset/coin/", "p3iv": "WenliangGuo/SCHEMA, dataset/coin/"}
+
+
+def _load_json(path: Path, what: str) -> Any:
+    text = _read_text(path, what)
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as err:
+        cut = " (the file ends there: truncated?)" if err.pos >= len(text.rstrip()) else ""
+        raise AnnotationError(f"{path}:{err.lineno}:{err.colno}: not valid JSON ({err.msg}){cut}; "
+                              f"the {what} is damaged") from None
+
+
+def _number(value: Any) -> float | None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    return float(value)
+
+
+def _step_id(value: Any) -> int | None:
+    """COIN writes step ids as strings (``"373"``); an int is accepted too."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int):
+        return value
+    if isinstance(value, str) and value.strip().isdigit():
+        return int(value)
+    return None
+
+
+def _task_id(value: Any) -> str | None:
+    step = _step_id(value)
+    return None if step is None else str(step)
+
+
+def parse_coin_database(path: str | Path):
+    """``(tasks, videos, action_map, subsets, skipped)`` of a ``COIN.json`` (see the module doc).
+
+    ``subsets``: ``(task, vid) -> "train" | "test"`` from each entry's ``subset``; ``skipped``: the
+    number of entries with an empty ``annotation`` list (left out, as no window can come from them).
+    """
+    path = Path(path)
+    data = _load_json(path, "COIN annotation file")
+    if not isinstance(data, dict) or not isinstance(data.get("database"), dict):
+        got = f"keys {sorted(data)[:5]}" if isinstance(data, dict) else type(data).__name__
+        raise AnnotationError(f"{path}: expected {{\"database\": {{<video id>: {{...}}}}}} (COIN's layout), got {got}")
+    rows: list[tuple[str, str, list[tuple[int, float, float, str]]]] = []
+    classes: dict[str, str] = {}
+    subsets: dict[tuple[str, str], str] = {}
+    labels: dict[int, tuple[str, str]] = {}  # step id -> (label, first video)
+    owner: dict[int, tuple[str, str]] = {}  # step id -> (task, first video)
+    skipped = 0
+    for vid, entry in data["database"].items():
+        where = f"{path}: database[{vid!r}]"
+        if not isinstance(entry, dict):
+            raise AnnotationError(f"{where}: expected an object, got {type(entry).__name__}")
+        task = _task_id(entry.get("recipe_type"))
+        if task is None:
+            raise AnnotationError(f"{where}.recipe_type: expected the task's integer id, got {entry.get('recipe_type')!r}")
+        name = entry.get("class", task)
+        if not isinstance(name, str) or not name:
+            raise AnnotationError(f"{where}.class: expected the task's name, got {name!r}")
+        if classes.setdefault(task, name) != name:
+            raise AnnotationError(f"{where}.class: {name!r}, but task {task} is {classes[task]!r} in another video")
+        subset = entry.get("subset")
+        if subset not in SUBSETS:
+            raise AnnotationError(f"{where}.subset: {subset!r} is not one of {', '.join(map(repr, SUBSETS))}")
+        annotation = entry.get("annotation")
+        if not isinstance(annotation, list):
+            raise AnnotationError(f"{where}.annotation: expected a list of segments, got {type(annotation).__name__}")
+        if not annotation:
+            skipped += 1
+            continue
+        segs = []
+        for i, seg in enumerate(annotation):
+            at = f"{where}.annotation[{i}]"
+            if not isinstance(seg, dict):
+                raise AnnotationError(f"{at}: expected {{id, segment, label}}, got {type(seg).__name__}")
+            step = _step_id(seg.get("id"))
+            if step is None or step < 1:
+                raise AnnotationError(f"{at}.id: expected a step id >= 1, got {seg.get('id')!r}")
+            times = seg.get("segment")
+            pair = [_number(t) for t in times] if isinstance(times, list) else []
+            if len(pair) != 2 or None in pair:
+                raise AnnotationError(f"{at}.segment: expected [start, end] in seconds, got {times!r}")
+            start, end = pair
+            if not (math.isfinite(start) and math.isfinite(end)):
+                raise AnnotationError(f"{at}.segment: times must be finite, got {times!r}")
+            if start < 0 or end < start:
+                raise AnnotationError(f"{at}.segment: expected 0 <= start <= end, got {times!r}")
+            label = seg.get("label")
+            if not isinstance(label, str) or not label.strip():
+                raise AnnotationError(f"{at}.label: expected the step's name, got {label!r}")
+            first_label, first_vid = labels.setdefault(step, (label, vid))
+            if first_label != label:
+                raise AnnotationError(f"{at}.label: step {step} is {label!r} here and {first_label!r} in video {first_vid!r}")
+            first_task, first_vid = owner.setdefault(step, (task, vid))
+            if first_task != task:
+                raise AnnotationError(f"{at}.id: step {step} belongs to task {first_task} (video {first_vid!r}), "
+                                      f"not to task {task}: COIN's steps are task-specific")
+            segs.append((step, start, end, label))
+        rows.append((task, vid, segs))
+        subsets[(task, vid)] = SUBSETS[subset]
+    if not rows:
+        raise AnnotationError(f"{path}: no annotated video in database")
+    steps_of: dict[str, list[int]] = defaultdict(list)
+    for step, (task, _) in sorted(owner.items()):
+        steps_of[task].append(step)
+    order = sorted(steps_of, key=int)
+    tasks = {t: Task(t, classes[t], tuple(labels[s][0] for s in steps_of[t])) for t in order}
+    position = {s: (t, k) for t in order for k, s in enumerate(steps_of[t], start=1)}
+    action_map = {f"{t}_{k}": s - 1 for s, (t, k) in position.items()}
+    rank = {t: i for i, t in enumerate(order)}
+    videos = [VideoAnnotation(task, vid, *_sorted_with_order([Segment(position[s][1], a, b) for s, a, b, _ in segs]))
+              for task, vid, segs in rows]
+    videos.sort(key=lambda v: (rank[v.task], v.vid))
+    return tasks, videos, action_map, subsets, skipped
+
+
+def read_coin_list(path: str | Path) -> list[tuple[str, str]]:
+    """The ``(task, vid)`` entries of a peer's COIN split file: a list of ``{"<video id>": {"recipe_type": ...}}``."""
+    path = Path(path)
+    data = _load_json(path, "COIN split file")
+    if not isinstance(data, list):
+        raise AnnotationError(f"{path}: expected a list of {{<video id>: <COIN entry>}} (the peers' split layout), "
+                              f"got {type(data).__name__}")
+    out = []
+    for i, item in enumerate(data):
+        if not isinstance(item, dict) or len(item) != 1:
+            raise AnnotationError(f"{path}: item {i}: expected {{<video id>: <COIN entry>}} with one key, got {str(item)[:120]!r}")
+        (vid, entry), = item.items()
+        task = _task_id(entry.get("recipe_type")) if isinstance(entry, dict) else None
+        if task is None:
+            raise AnnotationError(f"{path}: item {i} ({vid!r}): expected an entry with an integer recipe_type")
+        out.append((task, vid))
+    return out
+
+
+def _read_pair(train: Path, test: Path) -> dict[str, list[tuple[str, str]]]:
+    return {"train": read_coin_list(train), "test": read_coin_list(test)}
+
+
+def _find(root: Path) -> Path:
+    if root.is_file():
+        return root
+    if (root / COIN_FILE).is_file():
+        return root / COIN_FILE
+    raise AnnotationError(f"{root}: no {COIN_FILE} here (data.annotations_root is the folder holding COIN's "
+                          f"annotation file, or the file itself)")
+
+
+def load_coin(root: str | Path, split_root: str | Path | None = None) -> AnnotatedRelease:
+    """Parse ``<root>/COIN.json`` and find the peers' split files under ``split_root`` (default: its folder)."""
+    path = _find(Path(root).expanduser().resolve())
+    tasks, videos, action_map, subsets, skipped = parse_coin_database(path)
+    folder = Path(split_root).expanduser().resolve() if split_root is not None else path.parent
+    official = {"train": [], "test": []}
+    for v in videos:
+        official[subsets[(v.task, v.vid)]].append((v.task, v.vid))
+    split_files, missing = {}, {}
+    for name, candidates in PEER_SPLIT_FILES.items():
+        for pair in candidates:
+            if all((folder / f).is_file() for f in pair):
+                split_files[name] = tuple(folder / f for f in pair)
+                break
+        else:
+            looked = " or ".join(" + ".join(pair) for pair in candidates)
+            missing[name] = f"(looked for {looked} in {folder}: the peer's files, {_WHERE[name]}; set data.split_root)"
+    release = AnnotatedRelease(
+        dataset="coin", root=path.parent, tasks=tasks, videos=videos, action_map=action_map,
+        vocabulary_kinds={778: "map"}, split_files=split_files, split_readers={n: _read_pair for n in split_files},
+        fixed_splits={"official": official}, missing_splits=missing,
+        notes={"videos_without_segments": skipped} if skipped else {},
+    )
+    logger.info("parsed COIN annotations %s: %d tasks, %d videos, %d segments (%d entries without segments)",
+                path, len(tasks), len(videos), release.num_segments, skipped)
+    return release
