@@ -1,17 +1,20 @@
-"""CrossTask data: the annotation release, feature sources, curation and the TorchRL dataset.
+"""Procedure-planning data (CrossTask, COIN, NIV): the annotations, feature sources, curation and the TorchRL dataset.
 
 Importing ``ddn_rl.data`` is cheap (numpy only); the torch/torchrl parts load on first use:
 
 * :mod:`~ddn_rl.data.annotations` — ``load_crosstask(root=None)`` -> ``CrossTaskRelease``
-* :mod:`~ddn_rl.data.features` — ``FeatureSource``, ``NpyFeatureSource`` (real ``.npy`` features)
+* :mod:`~ddn_rl.data.coin` — ``load_coin(root)`` (COIN.json); :mod:`~ddn_rl.data.niv` — ``load_niv(root)``
+  (NIV's ``csvs/``); both -> ``AnnotatedRelease``; :mod:`~ddn_rl.data.releases` — ``load_release(config)``
+* :mod:`~ddn_rl.data.features` — ``FeatureSource``, ``NpyFeatureSource`` (real ``.npy`` features);
+  :mod:`~ddn_rl.data.s3d` — ``S3DFeatureSource`` (the S3D ``processed_data`` files of P3IV/PDPP/SCHEMA)
 * :mod:`~ddn_rl.data.standin` — ``StandinFeatureSource`` (the seeded stand-in renderer, v1); :mod:`~ddn_rl.data.standin_v2` — ``StandinV2FeatureSource`` (v2: persistent object states, preconditions)
 * :mod:`~ddn_rl.data.curation` — ``CurationConfig`` (every protocol option), ``curate``, ``format_report``
 * :mod:`~ddn_rl.data.dataset` — ``CrossTaskPlanning`` (a ``BaseDatasetExperienceReplay``, registered
   as ``"crosstask"``), ``ensure_curated``
 * :mod:`~ddn_rl.data.samplers` — ``WindowSampler`` (``SamplerWithoutReplacement`` over window starts)
 * :mod:`~ddn_rl.data.cache` — cache location, keys and atomic builds
-* :mod:`~ddn_rl.data.toy` — ``write_toy_release``, ``write_toy_features`` (small data in the official
-  layout, for tests)
+* :mod:`~ddn_rl.data.toy` — ``write_toy_release``, ``write_toy_features``, ``write_toy_coin``,
+  ``write_toy_niv``, ``write_toy_s3d_features`` (small data in each official layout, for tests)
 
 See ``docs/data.md`` (protocol options, real features) and ``docs/standin_features.md``.
 
@@ -32,6 +35,11 @@ _LAZY = {
     "Segment": "annotations",
     "VideoAnnotation": "annotations",
     "AnnotationError": "annotations",
+    "AnnotatedRelease": "annotations",
+    "load_coin": "coin",
+    "load_niv": "niv",
+    "load_release": "releases",
+    "S3DFeatureSource": "s3d",
     "FeatureSource": "features",
     "NpyFeatureSource": "features",
     "FeatureError": "features",
@@ -47,6 +55,9 @@ _LAZY = {
     "WindowSampler": "samplers",
     "write_toy_release": "toy",
     "write_toy_features": "toy",
+    "write_toy_coin": "toy",
+    "write_toy_niv": "toy",
+    "write_toy_s3d_features": "toy",
 }
 
 __all__ = sorted(_LAZY)

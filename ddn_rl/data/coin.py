@@ -69,7 +69,8 @@ def _load_json(path: Path, what: str) -> Any:
     try:
         return json.loads(text)
     except json.JSONDecodeError as err:
-        cut = " (the file ends there: truncated?)" if err.pos >= len(text.rstrip()) else ""
+        at_end = err.pos >= len(text.rstrip()) - 2 or err.msg.startswith("Unterminated string")  # the input ran out
+        cut = " (the file ends there: truncated?)" if at_end else ""
         raise AnnotationError(f"{path}:{err.lineno}:{err.colno}: not valid JSON ({err.msg}){cut}; "
                               f"the {what} is damaged") from None
 
