@@ -25,6 +25,7 @@ Usage::
     python recipes/compare.py                    # the full comparison (3 seeds, T = 3 and 4)
     python recipes/compare.py compare=quick      # a few minutes: a data subset, few epochs
     python recipes/compare.py compare=smoke      # seconds: the end-to-end test's settings
+    python recipes/compare.py data=coin data.annotations_root=/data/coin compare=quick   # COIN (or data=niv ...)
     python recipes/compare.py seeds=[0] horizons=[3] planning_systems=[random,retrieval] walkthrough_systems=[]
 """
 
@@ -293,6 +294,7 @@ def render_table(agg: dict, systems: list[str], metrics: tuple[str, ...], fmt: M
 def describe_data(data: Mapping) -> dict:
     train = data["train"]
     return {
+        "dataset": getattr(train, "dataset", "crosstask"),
         "feature_source": train.feature_source,
         "obs_dim": train.obs_dim,
         "num_actions": train.num_actions,
@@ -327,6 +329,7 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
     """Everything :func:`main` does, callable from tests and notebooks; returns the results dict."""
     import torch
 
+    from ddn_rl.data.curation import DATASET_LABELS, CurationConfig
     from ddn_rl.evaluation.report import evaluation_note, plain, write_results
     from ddn_rl.training.logging import close_logger, log_scalars, log_text, make_logger
     from ddn_rl.utils.io import atomic_write_text
@@ -389,10 +392,12 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
         k_plans = sorted({r["uncertainty"]["k"] for r in records if "uncertainty" in r})
         elapsed = time.perf_counter() - t_start
         sources = sorted({d["feature_source"] for d in data_info.values()})
+        dataset = DATASET_LABELS[CurationConfig.from_mapping(cfg.data).dataset]
         description = describe_comparison(cfg, records, confidence)
         header = (
             f"Command: `{shlex.join(['python', *sys.argv])}`. "
-            f"Features: {', '.join(sources)} ({'stand-in renderer, NOT the real CrossTask features' if any(s.startswith('standin') for s in sources) else 'real'}). "
+            f"Data: {dataset}. Features: {', '.join(sources)} "
+            f"({f'stand-in renderer, NOT the real {dataset} features' if any(s.startswith('standin') for s in sources) else 'real'}). "
             f"Seeds {seeds}; cells: mean over seeds [{int(round(100 * confidence))}% interval over training seeds and test videos: "
             f"{description['interval']['description']}; clipped to the metric's range]; "
             f"SR, mAcc, mIoU, pairwise accuracy in %, Hamming distance in clips. Total time {elapsed / 60:.1f} min.\n\n"

@@ -1,4 +1,4 @@
-"""``CrossTaskPlanning``: the curated CrossTask planning windows as a TorchRL offline dataset.
+"""``CrossTaskPlanning``: the curated planning windows (CrossTask, or COIN / NIV with ``config.dataset``) as a TorchRL offline dataset.
 
 The dataset follows TorchRL's ``BaseDatasetExperienceReplay`` convention (like ``MinariExperienceReplay``):
 a ``TensorStorage`` over a memory-mapped TensorDict in TED format, an ``ImmutableDatasetWriter``, and a
@@ -503,6 +503,11 @@ class CrossTaskPlanning(BaseDatasetExperienceReplay):
     @property
     def task_names(self) -> list[str]:
         return list(self._meta["task_names"])
+
+    @property
+    def dataset(self) -> str:
+        """``'crosstask'``, ``'coin'`` or ``'niv'``: whose annotations the windows come from."""
+        return self._meta.get("dataset", "crosstask")
 
     @property
     def feature_source(self) -> str:

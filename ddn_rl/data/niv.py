@@ -13,8 +13,8 @@ task file ``get things out``). With ``niv_task.json`` each task's steps and thei
 (its tasks are matched to the file prefixes by their steps), so the 48-action vocabulary (the tasks'
 steps in task order) is SCHEMA's ``niv_action_idx.json``; without it, a task's steps are the names its
 files use, sorted alphabetically, and the tasks are sorted by prefix. Rows are kept in file order too
-(``segment_order: file``): 44 of the 148 files SCHEMA ships list steps out of time order, 46 have
-overlapping steps. NIV's licence is not stated with its release, so nothing of it ships with ddn_rl.
+(``segment_order: file``): 44 of the 148 files SCHEMA's repository holds list steps out of time order,
+and 8 have overlapping steps. NIV's licence is not stated with its release, so nothing of it ships with ddn_rl.
 
 The peers' split files, read from ``data.split_root`` (default: ``<root>``): PDPP's ``train70.json`` /
 ``test30.json`` (lists of ``{"feature": ".../<video>.npy", "task_id": k}``; split ``pdpp``), SCHEMA's

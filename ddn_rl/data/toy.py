@@ -202,7 +202,7 @@ def write_toy_niv(root: str | Path, videos_per_task: int = 4, seed: int = 0, tas
             times = _toy_times(rng, n, overlap=v == 3)
             rows = [(steps[k].upper(), s, e) for k, (s, e) in zip(order, times)]
             if v == 1 and n > 2:
-                rows[0], rows[1] = rows[1], rows[0]  # out of time order, as 44 of the files peers ship
+                rows[0], rows[1] = rows[1], rows[0]  # out of time order, as 44 of the 148 files in SCHEMA's repository
             rows_of[vid] = (t, rows)
             (root / "csvs" / f"{vid}.csv").write_text("".join(f"{a},{s!r},{e!r}\n" for a, s, e in rows))
     if task_file:
