@@ -73,6 +73,9 @@ def _load_json(path: Path, what: str) -> Any:
         cut = " (the file ends there: truncated?)" if at_end else ""
         raise AnnotationError(f"{path}:{err.lineno}:{err.colno}: not valid JSON ({err.msg}){cut}; "
                               f"the {what} is damaged") from None
+    except (ValueError, RecursionError) as err:  # a number over Python's 4,300-digit limit, nesting too deep
+        raise AnnotationError(f"{path}: not readable JSON ({' '.join(str(err).split())[:160] or type(err).__name__}); "
+                              f"the {what} is damaged") from None
 
 
 def _number(value: Any) -> float | None:
@@ -127,7 +130,7 @@ def parse_coin_database(path: str | Path):
         if classes.setdefault(task, name) != name:
             raise AnnotationError(f"{where}.class: {name!r}, but task {task} is {classes[task]!r} in another video")
         subset = entry.get("subset")
-        if subset not in SUBSETS:
+        if not isinstance(subset, str) or subset not in SUBSETS:
             raise AnnotationError(f"{where}.subset: {subset!r} is not one of {', '.join(map(repr, SUBSETS))}")
         annotation = entry.get("annotation")
         if not isinstance(annotation, list):

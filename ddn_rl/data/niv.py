@@ -74,6 +74,9 @@ def _json(path: Path, what: str):
         return json.loads(text)
     except json.JSONDecodeError as err:
         raise AnnotationError(f"{path}:{err.lineno}:{err.colno}: not valid JSON ({err.msg}); the {what} is damaged") from None
+    except (ValueError, RecursionError) as err:  # a number over Python's 4,300-digit limit, nesting too deep
+        raise AnnotationError(f"{path}: not readable JSON ({' '.join(str(err).split())[:160] or type(err).__name__}); "
+                              f"the {what} is damaged") from None
 
 
 def parse_niv_csv(path: str | Path) -> list[tuple[str, float, float]]:
