@@ -282,8 +282,9 @@ def test_goal_contrast_ranks_the_true_plan_against_near_misses():
     assert bool((differ == 1).all())  # each negative changes exactly one step
 
 
-def test_action_contrast_is_the_cross_entropy_of_the_true_action_over_every_action():
-    ddn, batch = make_ddn(), make_batch()
+@pytest.mark.parametrize("residual", [False, True])
+def test_action_contrast_is_the_cross_entropy_of_the_true_action_over_every_action(residual):
+    ddn, batch = make_ddn(residual=residual), make_batch()
     out = DDNLoss(ddn, action_contrast_weight=2.0)(batch)
     x = ddn.encode(batch["observation"][:, 0])
     targets = ddn.encode(batch["next", "observation"])
@@ -300,6 +301,9 @@ def test_action_contrast_is_the_cross_entropy_of_the_true_action_over_every_acti
     sampled = DDNLoss(ddn, action_contrast_weight=1.0, action_contrast_negatives=2)(batch)["loss_action_contrast"]
     assert torch.isfinite(sampled) and grad_norm(sampled, ddn.state_encoder.parameters()) > 0
     assert "loss_action_contrast" not in DDNLoss(ddn).out_keys
+    ddn.forward_dynamics.action_table = lambda embeddings: None  # a T that cannot be factorised: the plain calls
+    plain = DDNLoss(ddn, action_contrast_weight=2.0)(batch)["loss_action_contrast"]
+    assert torch.allclose(plain, out["loss_action_contrast"], atol=1e-5)
 
 
 def test_latent_regulariser_penalises_a_collapsed_encoder():

@@ -437,8 +437,13 @@ class DDNLoss(LossModule):
             shift = torch.randint(1, num, (true.shape[0], k), device=action.device)
             candidates = torch.cat([true[:, None], (true[:, None] + shift) % num], 1)  # the truth first
             target = torch.zeros_like(true)
-        width = candidates.shape[1]
-        pred = ddn.forward_dynamics(states[:, None].expand(-1, width, -1), ddn.embed(candidates)).mean  # [N, C, L]
+        world_model = ddn.forward_dynamics
+        table = world_model.action_table(ddn.action_embedding.all_actions()) if hasattr(world_model, "action_table") else None
+        if table is not None:  # T's first layer split into its state and action halves: W_x x once per state
+            pred = world_model.successors(table, states, candidates)  # [N, C, L]
+        else:  # any other T: one call per (state, action) pair
+            width = candidates.shape[1]
+            pred = world_model(states[:, None].expand(-1, width, -1), ddn.embed(candidates)).mean
         logits = -0.5 * (pred - targets.reshape(b * horizon, 1, -1)).pow(2).sum(-1)
         loss = F.cross_entropy(logits, target)
         return loss, (logits.detach().argmax(-1) == target).float().mean()
