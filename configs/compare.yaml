@@ -11,7 +11,7 @@ defaults:
 horizons: [3, 4]
 seeds: [0, 1, 2]
 # Table 1 rows, in the paper's order
-planning_systems: [random, retrieval, wltdo, uaaa, upn, ddn_no_p, ddn_no_t, ddn_paper, ddn]
+planning_systems: [random, retrieval, wltdo, uaaa, upn, diffusion, ddn_no_p, ddn_no_t, ddn_paper, ddn]
 # Table 2 rows (systems in both lists are trained once per horizon and seed)
 walkthrough_systems: [random, retrieval, visual_ordering, causal_infogan, ddn_no_t, ddn_no_p, ddn_paper, ddn]
 

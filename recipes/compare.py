@@ -58,6 +58,8 @@ CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 PLANNING_METRICS = ("success_rate", "mean_accuracy", "miou")
 UNCERTAINTY_METRICS = ("mode_precision", "mode_recall", "kl", "nll")
 WALKTHROUGH_METRICS = ("hamming_distance", "pairwise_accuracy")
+#: systems whose plans are random draws from a ``model.seed`` stream (the comparison sets it to the run's seed)
+SEEDED_SAMPLERS = ("random", "diffusion")
 #: display names of the systems (the paper's row labels)
 SYSTEM_LABELS = {
     "random": "Random",
@@ -65,6 +67,7 @@ SYSTEM_LABELS = {
     "wltdo": "WLTDO",
     "uaaa": "UAAA",
     "upn": "UPN",
+    "diffusion": "Diffusion (PDPP-style)",
     "ddn_no_p": "DDN w/o P",
     "ddn_no_t": "DDN w/o T",
     "ddn": "DDN",
@@ -86,13 +89,13 @@ def model_config(cfg: DictConfig, name: str, seed: int, snapshot: Mapping | None
     """
     if snapshot is not None and name in snapshot:
         merged = dict(snapshot[name])
-        if name == "random":
+        if name in SEEDED_SAMPLERS:
             merged["seed"] = int(seed)
         return merged
     from ddn_rl.pipeline import model_config as read_model_config
 
     merged = read_model_config(name, as_dict(cfg.model_overrides.get(name, None)) or {}, CONFIG_DIR)
-    if name == "random":
+    if name in SEEDED_SAMPLERS:
         merged["seed"] = int(seed)  # a different random stream per seed
     return merged
 

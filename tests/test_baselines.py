@@ -24,13 +24,14 @@ from ddn_rl.baselines.uaaa import viterbi_last_state
 from ddn_rl.systems import build_system
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs" / "model"
-BASELINES = ("random", "retrieval", "wltdo", "uaaa", "upn", "visual_ordering", "causal_infogan")
-TRAINABLE_PLANNERS = ("wltdo", "uaaa", "upn")
+BASELINES = ("random", "retrieval", "wltdo", "uaaa", "upn", "diffusion", "visual_ordering", "causal_infogan")
+TRAINABLE_PLANNERS = ("wltdo", "uaaa", "upn", "diffusion")
 WALKTHROUGH = ("random", "retrieval", "visual_ordering", "causal_infogan")
 SMALL = {
     "wltdo": {"latent_dim": 16, "hidden_dim": 16, "rnn_hidden": 16},
     "uaaa": {"latent_dim": 16, "hidden_dim": 16, "rnn_hidden": 16, "recognizer_hidden": 16},
     "upn": {"latent_dim": 16, "hidden_dim": 16, "inner_steps": 3},
+    "diffusion": {"num_tasks": 1, "hidden_dim": 16, "dim_mults": [1, 2], "task_hidden": 16, "num_samples": 4, "sampling_steps": 5},
     "visual_ordering": {"latent_dim": 16, "hidden_dim": 16},
     "causal_infogan": {"code_dim": 3, "noise_dim": 4, "hidden_dim": 32},
     "random": {"seed": 3},

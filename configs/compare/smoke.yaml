@@ -15,6 +15,7 @@ model_overrides:
   wltdo: {latent_dim: 16, hidden_dim: 16, rnn_hidden: 16}
   uaaa: {latent_dim: 16, hidden_dim: 16, rnn_hidden: 16, recognizer_hidden: 16}
   upn: {latent_dim: 16, hidden_dim: 16, inner_steps: 2}
+  diffusion: {hidden_dim: 16, dim_mults: [1, 2], task_hidden: 16, num_samples: 4}
   visual_ordering: {latent_dim: 16, hidden_dim: 16}
   causal_infogan: {code_dim: 4, noise_dim: 4, hidden_dim: 32}
   ddn: {latent_dim: 16, hidden_dim: 16, prior_hidden: 16}
