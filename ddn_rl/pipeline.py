@@ -46,6 +46,55 @@ def make_splits(data_cfg: Mapping[str, Any], horizon: int, batch_size: int, cach
     }
 
 
+def train_or_load(
+    name: str,
+    model_cfg: Mapping[str, Any],
+    optim_cfg: Mapping[str, Any],
+    splits: Mapping[str, Any],
+    horizon: int,
+    run_dir: Path,
+    *,
+    seed: int = 0,
+    device="cpu",
+    checkpoint: str | Path | None = None,
+    logger=None,
+    progress: bool = False,
+):
+    """``(system, record)``: ``name`` trained on ``splits["train"]`` (selected on ``splits["val"]``) or loaded
+    from ``checkpoint`` (its non-gradient state, e.g. a retrieval index, refitted); seeded systems restarted.
+
+    ``record`` holds the system, horizon, seed, ``train_s`` and what training selected (best epoch,
+    validation metrics, checkpoint) or the checkpoint loaded.
+    """
+    import torch
+
+    from ddn_rl.systems import build_system
+    from ddn_rl.training import train_system
+    from ddn_rl.training.checkpoint import load_checkpoint, load_system
+
+    train, val = splits["train"], splits["val"]
+    device = torch.device(device)
+    record: dict[str, Any] = {"system": name, "horizon": int(horizon), "seed": int(seed)}
+    t0 = time.perf_counter()
+    if checkpoint is not None:
+        system = load_system(checkpoint, map_location=device)
+        if system.system_name != name or system.horizon != horizon:
+            raise ValueError(f"checkpoint {checkpoint} holds {system.system_name} for T={system.horizon}, not {name} for T={horizon}")
+        system.fit(train)  # non-gradient state (e.g. a retrieval index) is rebuilt, not stored
+        record["checkpoint"] = str(checkpoint)
+    else:
+        system = build_system(name, train.obs_dim, train.num_actions, horizon, dict(model_cfg)).to(device)
+        result = train_system(system, train, val, dict(optim_cfg), run_dir, logger=logger, seed=int(seed), progress=progress)
+        if system.trainable and result.best_checkpoint is not None and result.best_checkpoint.is_file():
+            system.load_state_dict(load_checkpoint(result.best_checkpoint, map_location=device)["model"])
+        record.update(best_epoch=result.best_epoch, epochs_run=len(result.history), val_metrics=result.val_metrics,
+                      checkpoint=str(result.best_checkpoint or result.last_checkpoint or ""))
+    if hasattr(system, "reset"):
+        system.reset()  # seeded systems restart their stream for the test split
+    record["train_s"] = time.perf_counter() - t0
+    return system, record
+
+
 def train_and_evaluate(
     name: str,
     model_cfg: Mapping[str, Any],
@@ -66,33 +115,11 @@ def train_and_evaluate(
     progress: bool = False,
 ) -> dict:
     """Train ``name`` (or load ``checkpoint``) and return its record: planning (and walkthrough) results."""
-    import torch
-
     from ddn_rl.evaluation.evaluate import collect_plans, evaluate_planning, evaluate_walkthrough
-    from ddn_rl.systems import build_system
-    from ddn_rl.training import train_system
-    from ddn_rl.training.checkpoint import load_checkpoint, load_system
 
-    train, val, test = splits["train"], splits["val"], splits["test"]
-    device = torch.device(device)
-    record: dict[str, Any] = {"system": name, "horizon": int(horizon), "seed": int(seed)}
-    t0 = time.perf_counter()
-    if checkpoint is not None:
-        system = load_system(checkpoint, map_location=device)
-        if system.system_name != name or system.horizon != horizon:
-            raise ValueError(f"checkpoint {checkpoint} holds {system.system_name} for T={system.horizon}, not {name} for T={horizon}")
-        system.fit(train)  # non-gradient state (e.g. a retrieval index) is rebuilt, not stored
-        record["checkpoint"] = str(checkpoint)
-    else:
-        system = build_system(name, train.obs_dim, train.num_actions, horizon, dict(model_cfg)).to(device)
-        result = train_system(system, train, val, dict(optim_cfg), run_dir, logger=logger, seed=int(seed), progress=progress)
-        if system.trainable and result.best_checkpoint is not None and result.best_checkpoint.is_file():
-            system.load_state_dict(load_checkpoint(result.best_checkpoint, map_location=device)["model"])
-        record.update(best_epoch=result.best_epoch, epochs_run=len(result.history), val_metrics=result.val_metrics,
-                      checkpoint=str(result.best_checkpoint or result.last_checkpoint or ""))
-    if hasattr(system, "reset"):
-        system.reset()  # seeded systems restart their stream for the test split
-    record["train_s"] = time.perf_counter() - t0
+    system, record = train_or_load(name, model_cfg, optim_cfg, splits, horizon, run_dir, seed=seed, device=device,
+                                   checkpoint=checkpoint, logger=logger, progress=progress)
+    test = splits["test"]
     t1 = time.perf_counter()
     kwargs = dict(confidence=confidence, n_resamples=n_resamples, seed=eval_seed)
     if getattr(system, "supports_planning", True):

@@ -12,7 +12,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "compare.py"
-PLANNERS = ["random", "retrieval", "wltdo", "uaaa", "upn", "ddn_no_p", "ddn_no_t", "ddn_paper", "ddn"]
+PLANNERS = ["random", "retrieval", "wltdo", "uaaa", "upn", "diffusion", "ddn_no_p", "ddn_no_t", "ddn_paper", "ddn"]
 WALKERS = ["random", "retrieval", "visual_ordering", "causal_infogan", "ddn_no_t", "ddn_no_p", "ddn_paper", "ddn"]
 
 

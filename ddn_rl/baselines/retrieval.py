@@ -7,7 +7,9 @@ feature block dominates by scale), in the same observation space every model see
 - ``plan``: the query key is ``[start, goal]`` (concatenated, standardised); the neighbour is the
   training window with the smallest distance (``model.distance``: ``l2``, squared Euclidean, the default;
   or ``cosine``); its actions are the plan. ``plan_score`` is minus the distance. Ties go to the
-  first-indexed window. Distances are computed as one matrix per chunk of ``model.chunk_size`` index
+  first-indexed window. A shorter horizon ``h`` (``td["horizon"]``, closed-loop replanning) is planned
+  from the last ``h`` steps of the training windows: the key of a window is then the clip before those
+  steps and its goal, and the plan is its last ``h`` actions (needs ``walkthrough_index``). Distances are computed as one matrix per chunk of ``model.chunk_size`` index
   rows, so memory stays ``O(B · chunk_size)``.
 - ``order``: the nearest training window by its first and last clip (the walkthrough's fixed ends);
   the query's middle clips are then put in the order of the neighbour's middle clips they resemble
@@ -168,6 +170,20 @@ class RetrievalSystem(PlanningSystem):
             self._ends_cache = (self.index_clips, ends)
         return self._ends_cache[1]
 
+    def _suffix_keys(self, horizon: int) -> torch.Tensor:
+        """``[W, 2D]`` keys of the last ``horizon`` steps of every indexed window: the clip before them and
+        the goal (the whole windows' ``[start, goal]`` keys for the system's horizon; cached)."""
+        if horizon == self.horizon:
+            return self.index_keys
+        if self.index_clips.shape[0] == 0:
+            raise RuntimeError("retrieval: planning fewer steps than the indexed windows needs their clips; "
+                               "fit() with model.walkthrough_index=true")
+        cache = getattr(self, "_suffix_cache", None)
+        if cache is None or cache[0] is not self.index_clips or cache[1] != horizon:
+            keys = torch.cat([self.index_clips[:, self.horizon - horizon], self.index_keys[:, self.obs_dim :]], -1)
+            self._suffix_cache = (self.index_clips, horizon, keys)
+        return self._suffix_cache[2]
+
     def _standardize(self, x: torch.Tensor) -> torch.Tensor:
         return self.standardizer(x) if self.cfg["standardize"] else x
 
@@ -204,13 +220,13 @@ class RetrievalSystem(PlanningSystem):
     def plan(self, td):
         self.check_inputs(td)
         horizon = planning_horizon(self, td)
-        if horizon != self.horizon:
+        if horizon > self.horizon:
             raise ValueError(f"retrieval copies training windows of horizon {self.horizon}; it cannot plan horizon {horizon}")
         if self.num_indexed == 0:
             raise RuntimeError("retrieval: the index is empty; call fit(train_dataset) first")
         query = torch.cat([self._standardize(td["observation"].float()), self._standardize(td["goal_observation"].float())], -1)
-        idx, dist = nearest_neighbours(query, self.index_keys, self.cfg["distance"], self.cfg["chunk_size"])
-        td.set("plan", self.index_actions[idx].to(query.device))
+        idx, dist = nearest_neighbours(query, self._suffix_keys(horizon), self.cfg["distance"], self.cfg["chunk_size"])
+        td.set("plan", self.index_actions[idx, self.horizon - horizon :].to(query.device))
         td.set("plan_score", -dist)
         td.set("retrieved_index", idx)
         return td

@@ -1,0 +1,8 @@
+# @package _global_
+# A quick closed-loop run: a fifth of the videos, 3 epochs, one seed.
+seeds: [0]
+optim:
+  epochs: 3
+  val_every: 3
+data:
+  video_fraction: 0.2

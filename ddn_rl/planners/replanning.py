@@ -1,0 +1,90 @@
+"""Receding-horizon control with any planning system: replan from each new observation, take the first step.
+
+:class:`ReplanningPolicy` wraps an object with the planning contract (``plan(td)`` writes ``plan [B, T]``,
+docs/architecture.md: DDN and its ablations, every baseline) as a TensorDict policy. It reads
+
+- ``observation``, ``goal_observation`` ``[B, D]``: the current observation and the goal;
+- ``step_count``, ``horizon`` ``[B, 1]``: the steps taken and the episode's length (an env such as
+  :class:`~ddn_rl.envs.replay.WindowReplayEnv` gives both);
+- ``prev_action`` ``[B]`` when present (DDN's P reads it: the action of the step just done),
+
+plans ``horizon − step_count`` steps (the ones left) from the current observation and writes the plan's
+first action to ``action``. Episodes whose steps left differ are planned in one call per distinct value;
+an episode with no step left gets action 0 (a rollout stops before it asks). The plans themselves are
+written to ``replanned`` ``[B, T]`` (the steps left, then ``-1``), for inspection.
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> class CountUp:  # plans 0, 1, 2, ... over the horizon it is asked for
+    ...     def plan(self, td):
+    ...         h = int(td["horizon"].reshape(-1)[0])
+    ...         return td.set("plan", torch.arange(h).expand(td.shape[0], h))
+    >>> policy = ReplanningPolicy(CountUp())
+    >>> td = TensorDict({"observation": torch.zeros(3, 2), "goal_observation": torch.zeros(3, 2),
+    ...                  "step_count": torch.tensor([[0], [2], [3]]), "horizon": torch.tensor([[3], [3], [3]])}, [3])
+    >>> out = policy(td)
+    >>> out["action"].tolist(), out["replanned"].tolist()
+    ([0, 0, 0], [[0, 1, 2], [0, -1, -1], [-1, -1, -1]])
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+__all__ = ["ReplanningPolicy"]
+
+#: entries passed on to ``system.plan`` when the policy's input has them
+PASSED_ON = ("prev_action",)
+
+
+class ReplanningPolicy(TensorDictModuleBase):
+    """MPC with a planning system: plan the steps left, act the first (module docstring).
+
+    Args:
+        system: anything with ``plan(td)`` (a :class:`~ddn_rl.systems.PlanningSystem`).
+        action_key: where the action is written.
+        plan_key: where the replanned steps are written (``None``: not written).
+    """
+
+    def __init__(self, system, action_key="action", plan_key="replanned"):
+        super().__init__()
+        if not callable(getattr(system, "plan", None)):
+            raise TypeError(f"ReplanningPolicy needs a planning system with plan(td), got {type(system).__name__}")
+        self.__dict__["system"] = system  # not a submodule: the policy owns no parameters
+        self.action_key, self.plan_key = action_key, plan_key
+        self.in_keys = ["observation", "goal_observation", "step_count", "horizon"]
+        self.out_keys = [action_key] + ([plan_key] if plan_key else [])
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        for key in self.in_keys:
+            if key not in tensordict.keys():
+                raise KeyError(f"ReplanningPolicy: the input has no {key!r} entry; it needs {self.in_keys}")
+        if tensordict.batch_dims != 1:
+            raise ValueError(f"ReplanningPolicy plans a [B] batch of episodes, got batch size {tuple(tensordict.batch_size)}")
+        b = tensordict.batch_size[0]
+        steps = tensordict.get("step_count").reshape(b)
+        total = tensordict.get("horizon").reshape(b)
+        left = total - steps
+        device = steps.device
+        action = torch.zeros(b, dtype=torch.int64, device=device)
+        longest = max(int(total.max()), 1)
+        replanned = torch.full((b, longest), -1, dtype=torch.int64, device=device)
+        for h in sorted(set(left[left > 0].tolist())):
+            rows = (left == h).nonzero().squeeze(-1)
+            query = {"observation": tensordict.get("observation")[rows], "goal_observation": tensordict.get("goal_observation")[rows],
+                     "horizon": torch.full((len(rows),), h, dtype=torch.int64, device=device)}
+            for key in PASSED_ON:
+                if key in tensordict.keys():
+                    query[key] = tensordict.get(key)[rows]
+            plan = self.system.plan(TensorDict(query, batch_size=[len(rows)], device=tensordict.device))["plan"].to(device)
+            if plan.shape != (len(rows), h):
+                raise RuntimeError(f"{type(self.system).__name__}.plan returned plans of shape {tuple(plan.shape)} for horizon {h}")
+            action[rows] = plan[:, 0].long()
+            replanned[rows, :h] = plan.long()
+        tensordict.set(self.action_key, action)
+        if self.plan_key:
+            tensordict.set(self.plan_key, replanned)
+        return tensordict
