@@ -11,6 +11,12 @@ Measures (medians over repeats, ``torch.set_num_threads`` left at its default):
   with torch's default threads and with one thread (its small ops are often faster on one), and the
   speed-up of the beam planner at batch 1024 over the faster of the two (target: >= 50x), as the
   median over rounds of the ratio within a round (both timed back to back, under the same load);
+- plans/s of the diffusion planner (``model=diffusion``, :class:`~ddn_rl.planners.diffusion.DiffusionPlanner`:
+  the default ``configs/model/diffusion.yaml`` network on 3200-d inputs, 105 actions, 18 tasks, random
+  weights, 10 DDIM jumps) at batch 1 and 64 and T = 3 (``--diffusion-batches``, ``--diffusion-horizons``:
+  it costs 0.57 GFLOP per sampled plan at T = 3, so larger settings take minutes), with ``K = 1`` and ``K = 10``
+  sampled plans per query, and the ratio of the beam planner's plans/s to it, as the median over rounds of the ratio within
+  a round (both timed back to back);
 - the whole CrossTask test split of the default protocol (pdpp split, 105 actions, T = 3), planned in
   one call (target: < 5 s); the windows come from ``ddn_rl.data``'s dataset (stand-in features) or,
   with ``--no-dataset`` or when it cannot be built, their count from the annotations and random features;
@@ -46,7 +52,9 @@ import torch
 from tensordict import TensorDict
 
 from ddn_rl.modules import DDNConfig, DualDynamicsNetwork
+from ddn_rl.modules.plan_diffusion import PlanDiffusionModel
 from ddn_rl.planners import BeamPlanner, QueuePlanner
+from ddn_rl.planners.diffusion import DiffusionPlanner
 from ddn_rl.planners.beam import CPU_CHUNK_SIZE, CUDA_CHUNK_SIZE
 from ddn_rl.utils.io import atomic_write_json
 
@@ -133,6 +141,13 @@ def flops_per_plan(ddn: DualDynamicsNetwork, horizon: int, beam_width: int, expa
     }
 
 
+def diffusion_model() -> PlanDiffusionModel:
+    """The diffusion planner's network as ``configs/model/diffusion.yaml`` builds it for 3200-d inputs, 105 actions, 18 tasks."""
+    from ddn_rl.systems import build_system
+
+    return build_system("diffusion", 3200, 105, 3, {}).model
+
+
 def random_queries(batch: int, obs_dim: int, seed: int = 0) -> TensorDict:
     g = torch.Generator().manual_seed(seed)
     return TensorDict(
@@ -196,6 +211,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--horizons", type=int, nargs="+", default=[3, 4, 6])
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024])
     parser.add_argument("--queue-queries", type=int, default=16, help="queries the queue form plans per repeat")
+    parser.add_argument("--diffusion-samples", type=int, nargs="+", default=[1, 10], help="plans the diffusion planner samples per query")
+    parser.add_argument("--diffusion-batches", type=int, nargs="+", default=[1, 64], help="batches (of --batches) the diffusion planner is timed at")
+    parser.add_argument("--diffusion-horizons", type=int, nargs="+", default=[3], help="horizons (of --horizons) the diffusion planner is timed at")
     parser.add_argument("--repeats", type=int, default=9)
     parser.add_argument("--no-dataset", action="store_true", help="count the test windows instead of loading them")
     parser.add_argument("--device", default="cpu")
@@ -204,12 +222,14 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     if args.quick:
         args.horizons, args.batches, args.queue_queries, args.repeats = [3], [1, 64], 2, 2
+        args.diffusion_batches, args.diffusion_samples = [1], [1, 2]
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     torch.manual_seed(0)
     beam_width = expand_k = 20
     ddn = DualDynamicsNetwork(3200, 105, DDNConfig()).eval().to(device)
+    diffusion = diffusion_model().eval().to(device)
     load_before = os.getloadavg()
     result: dict = {
         "benchmark": "planning speed (benchmarks/plan.py)",
@@ -223,6 +243,9 @@ def main(argv=None) -> dict:
             "load_average_before": load_before,
         },
         "model": {"obs_dim": 3200, "num_actions": 105, "config": "DDNConfig() defaults", "weights": "random"},
+        "diffusion": {"config": "configs/model/diffusion.yaml defaults (hidden_dim 128, dim_mults [1, 2, 4], 200 steps), 18 tasks",
+                      "sampling_steps": 10, "samples_per_query": args.diffusion_samples, "weights": "random",
+                      "parameters": sum(p.numel() for p in diffusion.parameters())},
         "planner": {"beam_width": beam_width, "expand_k": expand_k, "beam_chunk_size": CPU_CHUNK_SIZE if device.type == "cpu" else CUDA_CHUNK_SIZE, "beam_workers": "torch.get_num_threads()", "queue": "beta = 20T, eta = 20, eps = 1e-5"},
         "flop_count": "matmul FLOPs of f, P and T per plan from the layer shapes, 2 per multiply-add, elementwise ops not counted; achieved_gflops counts the work as implemented (factorised first layers), model_equivalent_gflops the same plans done with plain module calls",
         "statistic": f"median of {args.repeats} repeats (batch 1: {4 * args.repeats}) after one warm-up; beam and queue repeats interleaved",
@@ -233,7 +256,7 @@ def main(argv=None) -> dict:
     result["matmul_gflops"] = {"fp32_2048x2048x2048": mm_big, "fp32_6400x128x128 (T candidate layer shape)": mm_t}
     print(f"matmul: {mm_big:.1f} GFLOP/s (2048^3), {mm_t:.1f} GFLOP/s (6400x128x128)", flush=True)
 
-    beam_rows, queue_rows = [], []
+    beam_rows, queue_rows, diffusion_rows = [], [], []
     for horizon in args.horizons:
         # one job per batch size and one for the queue form; their repeats are interleaved in time so
         # that load from other processes falls on all of them alike
@@ -242,6 +265,11 @@ def main(argv=None) -> dict:
             planner = BeamPlanner(ddn, horizon, beam_width=beam_width, expand_k=expand_k)
             td = random_queries(batch, 3200).to(device)
             jobs.append(("beam", batch, partial(planner.plan, td), 4 if batch == 1 else 1))
+        for batch in [b for b in args.batches if b in args.diffusion_batches and horizon in args.diffusion_horizons]:
+            td = random_queries(batch, 3200).to(device)
+            for k in args.diffusion_samples:
+                sampler = DiffusionPlanner(diffusion, horizon, num_samples=k, sampling_steps=10)
+                jobs.append(("diffusion", (batch, k), partial(sampler, td.clone()), 4 if batch == 1 else 1))
         queue = QueuePlanner(ddn, horizon, threads=None)  # thread count set here, not by the planner
         queue_td = random_queries(args.queue_queries, 3200, seed=2).to(device)
         jobs.append(("queue", args.queue_queries, partial(queue.plan, queue_td), 1))
@@ -256,6 +284,16 @@ def main(argv=None) -> dict:
                 wall[i] += timed(fn, per_round, warmup=0, cpu=cpu[i])
         for i, (kind, n, _, _) in enumerate(jobs):
             med, med_cpu = statistics.median(wall[i]), statistics.median(cpu[i])
+            if kind == "diffusion":
+                (batch, k), beam_i = n, next(j for j, job in enumerate(jobs) if job[0] == "beam" and job[1] == n[0])
+                row = {"horizon": horizon, "batch": batch, "samples_per_query": k, "median_s": med, "plans_per_s": batch / med,
+                       "plans_per_cpu_s": batch / med_cpu, "times_s": wall[i], "cpu_s": cpu[i],
+                       # per round: beam and diffusion at this batch timed back to back, under the same load
+                       "beam_over_diffusion": statistics.median(d / b for b, d in zip(wall[beam_i], wall[i]))}
+                diffusion_rows.append(row)
+                print(f"diffusion T={horizon} B={batch:5d} K={k:3d}: {row['plans_per_s']:9.1f} plans/s  "
+                      f"(beam/diffusion {row['beam_over_diffusion']:.1f}x)", flush=True)
+                continue
             row = {
                 "horizon": horizon,
                 "median_s": med,
@@ -279,7 +317,11 @@ def main(argv=None) -> dict:
                 row.update(queries=n, seconds_per_plan=med / n, torch_threads=1 if kind == "queue_one_thread" else torch.get_num_threads())
                 queue_rows.append(row)
                 print(f"queue T={horizon} ({row['torch_threads']} thread(s)): {row['plans_per_s']:9.2f} plans/s  ({row['plans_per_cpu_s']:.2f} plans per CPU s)", flush=True)
-    result["beam"], result["queue"] = beam_rows, queue_rows
+    result["beam"], result["queue"], result["diffusion"] = beam_rows, queue_rows, diffusion_rows
+    result["beam_over_diffusion_note"] = (
+        "median over rounds of (diffusion seconds / beam seconds) for the same batch and horizon, both timed back to back in a "
+        "round: how many times more plans per second the beam planner makes; the beam returns its 20 best plans, the "
+        "diffusion planner K samples")
     largest = max(args.batches)
 
     def faster_queue(horizon: int, key: str) -> dict:

@@ -31,6 +31,8 @@ def test_plan_benchmark_smoke(tmp_path):
     (key,) = result["speedup_over_queue"]
     assert result["speedup_over_queue"][key] > 0 and len(result["speedup_over_queue_per_round"][key]) == 2
     assert result["beam"][0]["flops_per_plan"]["total"] > 0
+    assert {(row["batch"], row["samples_per_query"]) for row in result["diffusion"]} == {(1, 1), (1, 2)}
+    assert all(row["plans_per_s"] > 0 and row["beam_over_diffusion"] > 0 for row in result["diffusion"])
 
 
 def test_train_benchmark_smoke(tmp_path):

@@ -1,5 +1,6 @@
-"""TorchRL environments over DDN's latent space (the world model is the forward dynamics T), and the
-sources their resets draw queries from (:mod:`ddn_rl.envs.sources`)."""
+"""TorchRL environments over DDN's latent space (the world model is the forward dynamics T), the
+sources their resets draw queries from (:mod:`ddn_rl.envs.sources`), and the replay of held-out
+windows for closed-loop evaluation (:mod:`ddn_rl.envs.replay`)."""
 
 from ddn_rl.envs.latent import (
     ACTION_MODES,
@@ -10,6 +11,7 @@ from ddn_rl.envs.latent import (
     recurrent_state_primer,
     squared_distance,
 )
+from ddn_rl.envs.replay import ReplayInputError, WindowReplayEnv
 from ddn_rl.envs.sources import DatasetQueries, NormalQueries, QuerySource, TensorQueries, as_query_source
 
 __all__ = [
@@ -21,7 +23,9 @@ __all__ = [
     "QuerySource",
     "RELAXATIONS",
     "REWARDS",
+    "ReplayInputError",
     "TensorQueries",
+    "WindowReplayEnv",
     "as_query_source",
     "recurrent_state_primer",
     "squared_distance",

@@ -4,23 +4,29 @@
 - :class:`QueuePlanner`: the paper's priority-queue form (β = 20T pops, η = 20, ε = 1e-5).
 - :func:`build_planner`: either, from a ``model.planner`` config mapping.
 - :class:`WalkthroughPlanner`: Algorithm 2, clip scores ``R`` and the exact best ordering.
+- :class:`DiffusionPlanner`: the diffusion planner's sampler (``model=diffusion``), a TensorDict policy.
+- :class:`ReplanningPolicy`: any planning system as a receding-horizon (MPC) policy.
 - :class:`LatentSearch`: the score and the ablation modes (``ddn``, ``no_t``, ``no_p``) they share.
 - :mod:`ddn_rl.planners.ordering`: the ordering solvers (exact and greedy).
 """
 
 from ddn_rl.planners.beam import BeamPlanner
+from ddn_rl.planners.diffusion import DiffusionPlanner
 from ddn_rl.planners.factory import PLANNERS, build_planner, planner_options
 from ddn_rl.planners.queue import QueuePlanner
+from ddn_rl.planners.replanning import ReplanningPolicy
 from ddn_rl.planners.search import MODES, LatentSearch, PlanningInputError
 from ddn_rl.planners.walkthrough import WalkthroughPlanner
 
 __all__ = [
     "BeamPlanner",
+    "DiffusionPlanner",
     "LatentSearch",
     "MODES",
     "PLANNERS",
     "PlanningInputError",
     "QueuePlanner",
+    "ReplanningPolicy",
     "WalkthroughPlanner",
     "build_planner",
     "planner_options",
