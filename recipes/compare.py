@@ -417,7 +417,7 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
                 md2,
                 "## Table 3: probabilistic plans (test split)" if md3 else "",
                 (f"The K = {', '.join(map(str, k_plans))} best plans of each window's planner, weighted by the softmax of their "
-                 "scores; reference = the ground truth of the windows with the same first and last action (the releases' "
+                 "scores (the diffusion planner's K samples have equal scores: each weighs 1/K); reference = the ground truth of the windows with the same first and last action (the releases' "
                  "grouping); ModePrec, ModeRec in %, KL and NLL in nats over whole plans (docs/metrics.md). "
                  "Cells: mean over seeds, **no intervals**. Systems that return a single plan are not listed.") if md3 else "",
                 md3,

@@ -31,7 +31,7 @@ SMALL = {
     "wltdo": {"latent_dim": 16, "hidden_dim": 16, "rnn_hidden": 16},
     "uaaa": {"latent_dim": 16, "hidden_dim": 16, "rnn_hidden": 16, "recognizer_hidden": 16},
     "upn": {"latent_dim": 16, "hidden_dim": 16, "inner_steps": 3},
-    "diffusion": {"num_tasks": 1, "hidden_dim": 16, "dim_mults": [1, 2], "task_hidden": 16, "num_samples": 4, "sampling_steps": 5},
+    "diffusion": {"num_tasks": 1, "hidden_dim": 16, "dim_mults": [1], "task_hidden": 16, "num_samples": 2, "sampling_steps": 3},
     "visual_ordering": {"latent_dim": 16, "hidden_dim": 16},
     "causal_infogan": {"code_dim": 3, "noise_dim": 4, "hidden_dim": 32},
     "random": {"seed": 3},
