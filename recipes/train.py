@@ -95,7 +95,8 @@ def make_resume_path(resume):
 def run(cfg: DictConfig) -> Path | None:
     from ddn_rl.training import resolve_optim, train_system
     from ddn_rl.training.distributed import init_distributed, shutdown_distributed
-    from ddn_rl.training.logging import close_logger, log_text, make_logger
+    from ddn_rl.training.dashboard import log_curation_report
+    from ddn_rl.training.logging import close_logger, make_logger
     from ddn_rl.training.rundir import claim_run_dir
     from ddn_rl.training.seeding import seed_everything
     from ddn_rl.utils.io import atomic_write_json
@@ -127,7 +128,7 @@ def run(cfg: DictConfig) -> Path | None:
                      system.system_name, device, train.num_windows, val.num_windows, train.obs_dim,
                      train.num_actions, train.feature_source, run_dir)
             logger = make_logger(cfg.logger, run_dir, f"{system.system_name}_T{cfg.horizon}", config=resolved)
-            log_text(logger, "curation_report", train.report)
+            log_curation_report(logger, train.report)
         try:
             optim = {**OmegaConf.to_container(cfg.optim, resolve=True), "epochs": int(cfg.epochs)}
             t1 = time.perf_counter()

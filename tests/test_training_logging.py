@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import socket
 
 import pytest
@@ -9,7 +10,7 @@ import torch
 
 from ddn_rl.systems import build_system
 from ddn_rl.training import train_system
-from ddn_rl.training.logging import close_logger, log_text, make_logger
+from ddn_rl.training.logging import LoggerSetupError, backend_available, close_logger, log_text, make_logger
 from ddn_rl.training.synthetic import SyntheticWindows
 
 OBS, A, T = 10, 5, 3
@@ -60,6 +61,38 @@ def test_wandb_offline_needs_no_network(tmp_path, monkeypatch):
     assert list((tmp_path / "wandb" / "data" / "artifacts").rglob("*")), "the checkpoint artifact was not staged"
 
 
+def test_wandb_run_holds_plan_tables_the_accuracy_plot_and_the_most_missed_actions(tmp_path):
+    from wandb_records import offline_runs
+
+    from ddn_rl.training.dashboard import log_curation_report
+
+    logger = make_logger({"backend": "wandb", "mode": "offline", "group": "g"}, tmp_path, "test")
+    try:
+        system, train, val = small_run()
+        log_curation_report(logger, {"splits": {"train": {"total": {"videos": 3, "windows": 32}}}})
+        train_system(system, train, val, {"epochs": 2}, tmp_path, logger=logger, progress=False)
+    finally:
+        close_logger(logger)
+    (run,) = offline_runs(tmp_path)
+    assert run.group == "g"
+    # one example-plans table and one per-step accuracy plot per validation (epochs 1 and 2)
+    tables = run.logged("val/example_plans")
+    assert [step for step, _ in tables] == [1, 2] and all(v["_type"] == "table-file" for _, v in tables)
+    images = run.logged("val/accuracy_by_step")
+    assert [step for step, _ in images] == [1, 2] and all(v["_type"] == "image-file" for _, v in images)
+    assert [step for step, _ in run.logged("val/accuracy_by_step/3")] == [1, 2]
+    assert [step for step, _ in run.logged("val/success_rate")] == [1, 2]  # the scalars of the same validations
+    assert run.logged("val/most_missed_actions") and run.logged("curation_report")
+    assert len(run.media("images")) == 2 and all(p.suffix == ".png" and p.stat().st_size > 0 for p in run.media("images"))
+    plans = json.loads(next(p for p in run.media("table") if p.name.startswith("example_plans")).read_text())
+    assert plans["columns"][:7] == ["window", "task", "video", "start", "goal", "truth", "plan"]
+    assert len(plans["data"]) == 8 and {row[7] for row in plans["data"]} <= {"✓", "✗"}
+    assert " → " in plans["data"][0][5]  # the ground truth in words
+    missed = json.loads(next(p for p in run.media("table") if p.name.startswith("most_missed")).read_text())
+    assert missed["columns"][:3] == ["action", "occurrences", "missed"]
+    assert [name for name, *_ in run.logged_artifacts if name.endswith("-checkpoint")] == ["ddn_no_p-checkpoint"]
+
+
 def test_logger_config_errors(tmp_path):
     assert make_logger({"backend": "none"}, tmp_path, "x") is None
     with pytest.raises(ValueError, match="logger.backend"):
@@ -68,3 +101,49 @@ def test_logger_config_errors(tmp_path):
         make_logger({"backend": "wandb", "mode": "offlne"}, tmp_path, "x")
     with pytest.raises(ValueError, match=r"logger: unknown key\(s\) \['projet'\]"):
         make_logger({"backend": "csv", "projet": "p"}, tmp_path, "x")
+
+
+@pytest.mark.parametrize("backend", ["tensorboard", "mlflow"])
+def test_a_missing_optional_backend_says_what_to_install(tmp_path, backend):
+    if backend_available(backend):
+        pytest.skip(f"{backend} is installed")
+    with pytest.raises(LoggerSetupError, match=rf"pip install 'ddn_rl\[{backend}\]'"):
+        make_logger({"backend": backend}, tmp_path, "test")
+
+
+@pytest.mark.skipif(not backend_available("tensorboard"), reason="tensorboard is not installed (pip install 'ddn_rl[tensorboard]')")
+def test_tensorboard_logger_writes_event_files(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    logger = make_logger({"backend": "tensorboard"}, tmp_path, "test", config={"optim": {"lr": 0.1, "betas": [0.9, 0.99]}})
+    try:
+        system, train, val = small_run()
+        train_system(system, train, val, {"epochs": 2}, tmp_path, logger=logger, progress=False)
+    finally:
+        close_logger(logger)
+    events = list((tmp_path / "tensorboard").rglob("events.out.tfevents.*"))
+    assert events, "no TensorBoard event file"
+    acc = EventAccumulator(str(events[0].parent), size_guidance={"images": 0, "tensors": 0, "scalars": 0}).Reload()
+    tags = acc.Tags()
+    assert {"val/success_rate", "train/loss", "val/accuracy_by_step/1"} <= set(tags["scalars"])
+    assert [e.step for e in acc.Scalars("val/success_rate")] == [1, 2]
+    assert "val/accuracy_by_step" in tags["images"] and len(acc.Images("val/accuracy_by_step")) == 2
+    assert any(t.startswith("val/example_plans") for t in tags["tensors"])  # text summaries (Markdown tables)
+
+
+@pytest.mark.skipif(not backend_available("mlflow"), reason="mlflow is not installed (pip install 'ddn_rl[mlflow]')")
+def test_mlflow_logger_records_metrics_tables_and_images(tmp_path):
+    import mlflow
+
+    logger = make_logger({"backend": "mlflow", "group": "g"}, tmp_path, "test", config={"optim": {"lr": 0.1}})
+    try:
+        system, train, val = small_run()
+        train_system(system, train, val, {"epochs": 1}, tmp_path, logger=logger, progress=False)
+    finally:
+        close_logger(logger)
+    client = mlflow.tracking.MlflowClient(tracking_uri=(tmp_path / "mlruns").as_uri())
+    (run,) = client.search_runs([client.get_experiment_by_name("ddn_rl").experiment_id])
+    assert run.data.tags["group"] == "g" and run.data.params["optim.lr"] == "0.1"
+    assert "val/success_rate" in run.data.metrics
+    artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
+    assert {"tables", "images"} <= artifacts

@@ -6,6 +6,9 @@ Examples:
     >>> p = plot_metric_vs_horizon(res, os.path.join(tempfile.mkdtemp(), "sr.png"), metrics=("success_rate",))
     >>> open(p, "rb").read(4)
     b'\\x89PNG'
+    >>> p = plot_accuracy_by_step([0.5, 0.25, 0.125], os.path.join(tempfile.mkdtemp(), "acc.png"))
+    >>> open(p, "rb").read(4)
+    b'\\x89PNG'
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from typing import Any, Mapping, Sequence
 
 from ddn_rl.utils.io import atomic_path
 
-__all__ = ["plot_metric_vs_horizon"]
+__all__ = ["plot_metric_vs_horizon", "plot_accuracy_by_step"]
 
 _TITLES = {"success_rate": "Success rate", "mean_accuracy": "Mean accuracy", "miou": "mIoU"}
 
@@ -39,7 +42,7 @@ def plot_metric_vs_horizon(
     path: str | os.PathLike,
     metrics: Sequence[str] = ("success_rate", "mean_accuracy", "miou"),
     title: str | None = None,
-    percent: bool = True,
+    percent: bool | Sequence[str] = True,
     dpi: int = 120,
 ) -> Path:
     """The paper's bar plot: one panel per metric, bars grouped by horizon T, one colour per system.
@@ -50,7 +53,8 @@ def plot_metric_vs_horizon(
         path: the PNG to write (atomically; parent folders are created).
         metrics: one panel each, left to right.
         title: figure title (e.g. which features the numbers were computed on).
-        percent: show fractions as percentages.
+        percent: show fractions as percentages: every metric (True), none (False), or the metrics named
+            (e.g. a Hamming distance in clips next to a pairwise accuracy in %).
 
     Returns:
         ``path`` as a :class:`~pathlib.Path`.
@@ -65,13 +69,14 @@ def plot_metric_vs_horizon(
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    scale = 100.0 if percent else 1.0
+    in_percent = set(metrics) if percent is True else set() if percent is False else set(percent)
     systems = list(results)
     width = 0.8 / len(systems)
     fig = Figure(figsize=(4.2 * len(metrics), 3.6), layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, len(metrics), squeeze=False)[0]
     for ax, metric in zip(axes, metrics):
+        scale = 100.0 if metric in in_percent else 1.0
         for s_idx, system in enumerate(systems):
             xs, ys, ex, ey, err_lo, err_hi = [], [], [], [], [], []
             for h_idx, h in enumerate(horizons):
@@ -94,12 +99,39 @@ def plot_metric_vs_horizon(
                 ax.errorbar(ex, ey, yerr=[err_lo, err_hi], fmt="none", ecolor="black", elinewidth=1.0, capsize=3)
         ax.set_xticks(range(len(horizons)), [f"T={h}" for h in horizons])
         ax.set_title(_TITLES.get(metric, metric))
-        ax.set_ylabel(f"{_TITLES.get(metric, metric)}{' (%)' if percent else ''}")
+        ax.set_ylabel(f"{_TITLES.get(metric, metric)}{' (%)' if metric in in_percent else ''}")
         ax.set_ylim(bottom=0)
         ax.grid(axis="y", alpha=0.3)
     axes[0].legend(fontsize="small")
     if title:
         fig.suptitle(title)
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=dpi)
+    return path
+
+
+def plot_accuracy_by_step(accuracy: Sequence[float], path: str | os.PathLike, title: str = "accuracy by step", dpi: int = 120) -> Path:
+    """A bar per step of the plan: the fraction of windows whose step ``t`` was planned right, in %.
+
+    ``accuracy`` is :func:`ddn_rl.metrics.accuracy_by_step`'s ``[T]`` fractions; ``path`` the PNG to write
+    (atomically).
+    """
+    if len(accuracy) == 0:
+        raise ValueError("plot_accuracy_by_step: no steps")
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(4, 3), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    steps = list(range(1, len(accuracy) + 1))
+    ax.bar(steps, [100 * float(a) for a in accuracy], color="tab:blue")
+    ax.set_xticks(steps)
+    ax.set_xlabel("step of the plan")
+    ax.set_ylabel("accuracy (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title(title)
     path = Path(path)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=dpi)

@@ -64,6 +64,7 @@ from ddn_rl.training.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
+from ddn_rl.training.dashboard import ValidationDashboard
 from ddn_rl.training.logging import flatten_metrics, log_artifact, log_scalars
 from ddn_rl.utils.io import atomic_save
 from ddn_rl.training.seeding import capture_rng_state, restore_rng_state, sampling_generator, seed_everything
@@ -211,7 +212,8 @@ def make_scheduler(optimizer: torch.optim.Optimizer, cfg: Mapping[str, Any]):
     )
 
 
-def evaluate_windows(system, data, batch_size: int = 256, with_loss: bool = True, seed: int = 0) -> dict[str, Any]:
+def evaluate_windows(system, data, batch_size: int = 256, with_loss: bool = True, seed: int = 0,
+                     keep_plans: dict | None = None) -> dict[str, Any]:
     """Plan every window of ``data`` with ``system.plan`` and score it; add the mean loss entries.
 
     The windows are planned by the evaluation's own pass (:func:`~ddn_rl.evaluation.evaluate.collect_plans`),
@@ -222,6 +224,8 @@ def evaluate_windows(system, data, batch_size: int = 256, with_loss: bool = True
     it only orders walkthrough clips) is scored on ordering instead
     (:func:`~ddn_rl.evaluation.evaluate.collect_orders`: each window's middle clips shuffled, seeded by
     ``seed``, so every validation sees the same shuffles) with :func:`~ddn_rl.metrics.walkthrough_metrics`.
+    ``keep_plans`` (a dict) receives the gathered plans (``pred``, ``gt``, ``window``, ``task``, ``video``) of
+    systems that plan, for the dashboards (:mod:`ddn_rl.training.dashboard`).
     """
     import numpy as np
 
@@ -244,15 +248,21 @@ def evaluate_windows(system, data, batch_size: int = 256, with_loss: bool = True
     if plans:
         outcome = collect_plans(system, data, batch_size, device=device, shard=shard, on_batch=add_loss)
         pred, gt = outcome.pred, outcome.gt
+        ids = (outcome.window, outcome.task, outcome.video) if keep_plans is not None else None
     else:
         pred, _ = collect_orders(system, data, batch_size, seed=seed, device=device, shard=shard, on_batch=add_loss)
         gt = np.broadcast_to(np.arange(pred.shape[1]), pred.shape)
-    parts = ddist.all_gather_objects((pred, gt, sums, count[0]))
+        ids = None
+    parts = ddist.all_gather_objects((pred, gt, sums, count[0], ids))
     pred = np.concatenate([p[0] for p in parts if len(p[0])])
     gt = np.concatenate([p[1] for p in parts if len(p[1])])
     total = sum(p[3] for p in parts)
     metrics: dict[str, Any] = dict(planning_metrics(pred, gt) if plans else walkthrough_metrics(pred, gt))
     metrics["windows"] = int(total)
+    if keep_plans is not None and plans:
+        keep_plans.update(pred=pred, gt=gt, **{key: None if any(p[4][i] is None for p in parts if len(p[0])) else
+                                               np.concatenate([p[4][i] for p in parts if len(p[0])])
+                                               for i, key in enumerate(("window", "task", "video"))})
     if sums:
         merged: dict[str, torch.Tensor] = {}
         for p in parts:
@@ -408,6 +418,7 @@ class _RunState:
     last_val: dict = field(default_factory=dict)
     start_epoch: int = 0
     resumed_batch: int | None = None  # the global batch size of the resumed run
+    last_plans: dict = field(default_factory=dict)  # the last validation's plans (dashboards; not checkpointed)
 
 
 @dataclass
@@ -426,13 +437,17 @@ class _Checkpoints:
 
 def _evaluate_untrained(system, val_data, cfg, paths: _Checkpoints, logger) -> TrainResult:
     """A system without gradient training: validate once, checkpoint it as epoch 0 (last = best)."""
-    last_val = evaluate_windows(system, val_data, cfg["val_batch_size"], with_loss=False) if val_data is not None else {}
+    plans: dict = {}
+    last_val = evaluate_windows(system, val_data, cfg["val_batch_size"], with_loss=False, keep_plans=plans) if val_data is not None else {}
     history = [{"epoch": 0, **flatten_metrics(last_val, prefix="val/")}]
     if ddist.current_context().is_main:
         save_checkpoint(paths.last, system, data_digest=paths.digest, epoch=0, train_config=cfg,
                         extra={"history": history, "best": None, "stale": 0})
         _atomic_copy(paths.last, paths.best)
         log_scalars(logger, history[0], step=0)
+        dashboard = ValidationDashboard(logger, val_data)
+        dashboard.validation(0, plans, best=True)
+        dashboard.finish()
         log_artifact(logger, paths.best, f"{system.system_name}-checkpoint", metadata=last_val)
     ddist.barrier()
     return TrainResult(paths.best, paths.last, last_val, history, best_epoch=0)
@@ -558,7 +573,8 @@ def _validate(system, val_data, cfg, scheduler, train_loss: float, state: _RunSt
     t1 = time.perf_counter()
     if hasattr(system, "calibrate"):  # e.g. T's goal variance for DDN's likelihood score
         system.calibrate(val_data, cfg["val_batch_size"])
-    state.last_val = evaluate_windows(system, val_data, cfg["val_batch_size"])
+    state.last_plans = {}
+    state.last_val = evaluate_windows(system, val_data, cfg["val_batch_size"], keep_plans=state.last_plans)
     record["time/val_s"] = time.perf_counter() - t1
     record.update(flatten_metrics(state.last_val, prefix="val/"))
     if scheduler is not None:
@@ -652,6 +668,7 @@ def train_system(
     model = ddist.wrap_data_parallel(system, find_unused_parameters=cfg["find_unused_parameters"])
     run = {"device": system.device, "steps": cfg["steps_per_epoch"], "global_batch": None}
     bar = _Progress(progress)
+    dashboard = ValidationDashboard(logger, val_data)  # example plans, per-step accuracy, most-missed actions
 
     # the loop: train, validate (select, schedule), checkpoint
     epoch = state.start_epoch - 1
@@ -671,6 +688,7 @@ def train_system(
         }
         if val_data is not None and ((epoch + 1) % cfg["val_every"] == 0 or epoch + 1 == epochs):
             _validate(system, val_data, cfg, scheduler, train_loss, state, epoch, record, paths)
+            dashboard.validation(epoch + 1, state.last_plans, best=state.best is not None and state.best["epoch"] == epoch + 1)
         elif val_data is None and scheduler is not None:
             scheduler.step(train_loss)
         state.history.append(record)
@@ -683,4 +701,5 @@ def train_system(
             log.info("early stopping after epoch %d: no improvement in %d validations", epoch + 1, state.stale)
             break
     bar.close()
+    dashboard.finish()
     return _finish(system, state, paths, logger, epoch)

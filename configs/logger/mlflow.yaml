@@ -1,0 +1,7 @@
+# TorchRL MLFlowLogger: a file store under <run dir>/mlruns (`mlflow ui --backend-store-uri <run dir>/mlruns`);
+# the experiment is `project`, the run carries a `group` tag. Optional: pip install 'ddn_rl[mlflow]'.
+backend: mlflow
+project: ddn_rl
+group: null
+exp_name: null
+tags: []
