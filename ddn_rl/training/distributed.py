@@ -12,6 +12,8 @@ Examples:
     (1, 0, True)
     >>> all_gather_objects([1, 2])
     [[1, 2]]
+    >>> mean_over_ranks({"loss": torch.tensor(0.5)})
+    {'loss': tensor(0.5000)}
 """
 
 from __future__ import annotations
@@ -87,6 +89,31 @@ def all_gather_objects(obj: Any) -> list[Any]:
         return [obj]
     out: list[Any] = [None] * ctx.world_size
     dist.all_gather_object(out, obj)
+    return out
+
+
+def mean_over_ranks(values: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Each tensor averaged over the ranks (one all-reduce for all of them), returned on the CPU.
+
+    The training loop's ``train/*`` epoch means go through it, so rank 0 logs the whole batch's
+    numbers, not its shard's. With even shards (every rank the same number of windows per step: the
+    loop's ``batch_size / world_size``) the mean of the ranks' means of a loss entry is its mean over
+    the global batch, what one process computes on the same windows; a batch statistic such as
+    ``latent_std`` becomes the mean of the ranks' values, not the statistic of the whole batch.
+    """
+    ctx = current_context()
+    if not ctx.is_distributed or not values:
+        return {k: v.detach().cpu() for k, v in values.items()}
+    keys = list(values)
+    device = torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else torch.device("cpu")
+    flat = torch.cat([values[k].detach().to(device, torch.float64).reshape(-1) for k in keys])
+    dist.all_reduce(flat, op=dist.ReduceOp.SUM)
+    flat = (flat / ctx.world_size).cpu()
+    out, i = {}, 0
+    for k in keys:
+        n = values[k].numel()
+        out[k] = flat[i:i + n].reshape(values[k].shape).to(values[k].dtype)
+        i += n
     return out
 
 

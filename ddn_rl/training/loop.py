@@ -26,7 +26,9 @@ first; a ``trainable`` system is then optimised on the sum of the ``loss_*`` ent
   NumPy, torch, each rank's sampling generator), epoch, history and selection state, so that on CPU a
   killed and resumed run ends with the same weights as an uninterrupted one.
 
-Checkpoints, logs and the progress bar come from rank 0 only.
+Checkpoints, logs and the progress bar come from rank 0 only; the ``train/*`` epoch means it logs are
+averaged over the ranks first (:func:`~ddn_rl.training.distributed.mean_over_ranks`: with even shards, a
+loss entry is then its mean over the global batch, what one process gives on the same windows).
 
 Examples:
     >>> import tempfile
@@ -565,7 +567,8 @@ def _train_epoch(model, optimizer, train_data, cfg, run: dict, state: _RunState,
         step += 1
         shown = step % 10 == 0 or step == run["steps"]
         bar.step((lambda: f"epoch {epoch + 1}/{epochs} loss {float(loss.detach()):.4f}" + _val_text(state.last_val)) if shown else None)
-    return _Epoch({k: (v / step).cpu() for k, v in sums.items()}, seen, step, time.perf_counter() - t0)
+    means = ddist.mean_over_ranks({k: v / step for k, v in sums.items()})  # the global batch's, not this rank's shard
+    return _Epoch(means, seen, step, time.perf_counter() - t0)
 
 
 def _validate(system, val_data, cfg, scheduler, train_loss: float, state: _RunState, epoch: int, record: dict, paths: _Checkpoints) -> None:
