@@ -1,5 +1,5 @@
 # Plan every window of a split with a trained system and print the paper's metrics:
-#   python recipes/evaluate.py                                   # newest outputs/train/**/checkpoints/best.pt
+#   python recipes/evaluate.py                                   # newest best.pt of outputs/train/** and multirun/train/**
 #   python recipes/evaluate.py checkpoint=outputs/train/ddn-T3/<run>   # a run directory or a .pt file
 # The data options are those the checkpoint's training run used (data_from_run: true); data.* overrides
 # apply only with data_from_run=false. docs/evaluation.md lists every key.
@@ -8,7 +8,8 @@ defaults:
   - logger: wandb
   - _self_
 
-checkpoint: null        # .pt file or training run directory; null = the newest best.pt under outputs/train
+checkpoint: null        # .pt file or training run directory; null = the newest best.pt under outputs/train or
+                        # multirun/train (printed, with its training config and data digests: pass a path to be sure)
 data_from_run: true     # take data.* and horizon from the training run's saved config
 horizon: 3              # used only when data_from_run is false or the run has no saved config
 split: test             # test | val
@@ -21,7 +22,8 @@ interval: videos        # bootstrap units: videos (all windows of a resampled vi
 miou_batch_size: 32     # mIoU (batch): windows per batch, in a seeded random order (PDPP: 32 per GPU); null = whole split
 plan_weights: softmax   # probabilistic metrics over the K plans of systems that return them: softmax of their scores | uniform
 walkthrough: true       # also order the shuffled clips of each window (systems that support it)
-examples: 25            # example plans (in words) in the printed output and the W&B table
+examples: 25            # example plans in words in the logger's table (<split>/example_plans); the first 5 are printed
+progress: true          # tqdm bars while planning and ordering
 planner:                # override the checkpoint's model.planner for this evaluation (null: keep it)
   type: null            #   beam | queue (the paper's priority-queue form)
   beam_width: null      #   eta

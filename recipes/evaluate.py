@@ -1,6 +1,6 @@
 """Evaluate a trained procedure-planning system on every window of the test split.
 
-    python recipes/evaluate.py                                    # the newest training run's best checkpoint
+    python recipes/evaluate.py                                    # the newest best.pt of outputs/train, multirun/train
     python recipes/evaluate.py checkpoint=outputs/train/ddn-T3/<run>/checkpoints/best.pt
     python recipes/evaluate.py split=val logger=none
 
@@ -10,8 +10,10 @@ table of SR / mAcc / mIoU with 90 % bootstrap intervals over test videos and eve
 headed by the protocol (split, vocabulary, rounding, step order, observation window, short videos,
 features), the interval method and how the variants were computed; writes ``predictions.jsonl`` (with
 each window's task, video, steps and seconds) and ``results.json`` (last, atomically) in the run
-directory, and logs the metrics, a table of example plans in words and the per-step accuracy plot to
-W&B (offline by default).
+directory, and logs the metrics, a table of example plans in words, the per-step accuracy plot and the
+most-missed actions to W&B (offline by default), in the training run's group, with the checkpoint as
+the run's input artifact (lineage). It says which checkpoint it plans with (path, training config
+digest, data digest) and shows a progress bar while planning.
 """
 
 from __future__ import annotations
@@ -33,16 +35,24 @@ warnings.filterwarnings("ignore", message=".*inherits from WeightUpdaterBase is 
 log = logging.getLogger("evaluate")
 
 HEADLINE = ("success_rate", "mean_accuracy", "miou")
+#: example plans printed (the logger's table holds ``examples`` of them)
+PRINTED_EXAMPLES = 5
+
+
+#: where ``checkpoint=null`` looks for the newest ``best.pt``: the training recipe's runs and its ``-m`` sweeps
+DEFAULT_SEARCH = ("outputs/train", "multirun/train")
 
 
 def find_checkpoint(checkpoint) -> Path:
-    """A ``.pt`` file, a run directory (its best, else last, checkpoint), or the newest best.pt under outputs/train."""
+    """A ``.pt`` file, a run directory (its best, else last, checkpoint), or the newest best.pt under
+    outputs/train or multirun/train (:data:`DEFAULT_SEARCH`)."""
     if checkpoint in (None, ""):
-        pattern = hydra.utils.to_absolute_path("outputs/train/**/checkpoints/best.pt")
-        found = sorted(glob.glob(pattern, recursive=True), key=os.path.getmtime)
+        found = sorted((path for folder in DEFAULT_SEARCH for path in
+                        glob.glob(hydra.utils.to_absolute_path(f"{folder}/**/checkpoints/best.pt"), recursive=True)),
+                       key=os.path.getmtime)
         if not found:
-            raise FileNotFoundError("checkpoint: none given and no outputs/train/**/checkpoints/best.pt found; "
-                                    "train first (python recipes/train.py) or pass checkpoint=<path>")
+            raise FileNotFoundError(f"checkpoint: none given and no {' or '.join(f + '/**/checkpoints/best.pt' for f in DEFAULT_SEARCH)} "
+                                    "found; train first (python recipes/train.py) or pass checkpoint=<path>")
         return Path(found[-1])
     path = Path(hydra.utils.to_absolute_path(str(checkpoint)))
     if path.is_dir():
@@ -108,34 +118,41 @@ def window_info(data, outcome):
     return [rows[int(w)] for w in outcome.window]
 
 
-def example_rows(outcome, names, k: int):
-    rows = []
-    for i in range(min(k, len(outcome.window))):
-        gt, pred = outcome.gt[i].tolist(), outcome.pred[i].tolist()
-        rows.append([int(outcome.window[i]), " → ".join(names[a] for a in gt), " → ".join(names[a] for a in pred), gt == pred])
-    return rows
+def plans_of(outcome) -> dict:
+    """The ``pred`` / ``gt`` / ``window`` / ``task`` / ``video`` arrays of a planning outcome (what the dashboards take)."""
+    return {"pred": outcome.pred, "gt": outcome.gt, "window": outcome.window, "task": outcome.task, "video": outcome.video}
 
 
-def plot_accuracy_by_step(acc, path: Path) -> Path:
-    import matplotlib
+class ProgressWindows:
+    """``data`` whose ``iter_windows`` advances a tqdm bar by each batch's windows once it has been planned
+    (the next batch asked for, or the end); everything else is ``data``'s."""
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    def __init__(self, data, desc: str, enabled: bool = True):
+        from tqdm.auto import tqdm
 
-    from ddn_rl.utils.io import atomic_path
+        self._data = data
+        self.bar = tqdm(total=int(data.num_windows), desc=desc, unit="window", dynamic_ncols=True, disable=not enabled)
 
-    fig, ax = plt.subplots(figsize=(4, 3))
-    steps = list(range(1, len(acc) + 1))
-    ax.bar(steps, [100 * a for a in acc], color="tab:blue")
-    ax.set_xticks(steps)
-    ax.set_xlabel("step of the plan")
-    ax.set_ylabel("accuracy (%)")
-    ax.set_title("accuracy by step")
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
-    plt.close(fig)
-    return path
+    def __getattr__(self, name):
+        return getattr(self._data, name)
+
+    def iter_windows(self, *args, **kwargs):
+        for batch in self._data.iter_windows(*args, **kwargs):
+            yield batch
+            self.bar.update(int(batch.shape[0]))
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def describe_checkpoint(checkpoint: Path, payload, searched: bool) -> dict:
+    """Which checkpoint an evaluation plans with: path, epoch, training config digest, data digest."""
+    from ddn_rl.training.checkpoint import held_epoch, training_config_digest
+
+    return {"path": str(checkpoint), "epoch": held_epoch(payload), "system": payload["system"]["name"],
+            "training_config_digest": training_config_digest(payload), "data_digest": payload.get("data_digest"),
+            "how": f"the newest best.pt under {' and '.join(DEFAULT_SEARCH)}: pass checkpoint=<path> to choose" if searched
+            else "given as checkpoint="}
 
 
 def check_options(cfg: DictConfig) -> None:
@@ -152,13 +169,17 @@ def check_options(cfg: DictConfig) -> None:
 
 
 def load_for_evaluation(cfg: DictConfig, device):
-    """``(checkpoint, system, data)``: the verified checkpoint, its system (with ``planner.*`` overrides) and the split it plans."""
+    """``(checkpoint, system, data, described)``: the verified checkpoint, its system (with ``planner.*``
+    overrides), the split it plans, and :func:`describe_checkpoint` (printed before anything is planned)."""
     from ddn_rl.training.checkpoint import check_best, dataset_digest, load_checkpoint, load_system
 
     checkpoint = find_checkpoint(cfg.checkpoint)
     payload = load_checkpoint(checkpoint)  # verified: checksums of weights and state
     if checkpoint.name == "best.pt":
         check_best(checkpoint, payload)  # holds the epoch its run recorded as best
+    described = describe_checkpoint(checkpoint, payload, searched=cfg.checkpoint in (None, ""))
+    print(f"checkpoint: {checkpoint} ({described['how']})\n  {described['system']}, epoch {described['epoch']}, "
+          f"training config digest {described['training_config_digest']}, data digest {described['data_digest']}", flush=True)
     system = load_system(checkpoint, map_location=device, payload=payload)
     planner_node = cfg.get("planner")  # null values: keep the checkpoint's option
     planner_overrides = {} if planner_node is None else {
@@ -178,7 +199,7 @@ def load_for_evaluation(cfg: DictConfig, device):
                              f"curates {digest} (another run's config, or the annotations/features changed); pass "
                              "data_from_run=false with the data.* options to evaluate it on other data")
         log.warning("checkpoint %s was trained on data with digest %s, evaluating on %s", checkpoint, payload.get("data_digest"), digest)
-    return checkpoint, system, data
+    return checkpoint, system, data, described
 
 
 def print_report(cfg, system, data, outcome, planning, walk, uncertainty, description, plan_s: float, device) -> list:
@@ -215,29 +236,41 @@ def print_report(cfg, system, data, outcome, planning, walk, uncertainty, descri
         print(f"\nProbabilistic plans: the K = {uncertainty['k']} best plans per window, weights = {uncertainty['weights_description']}; "
               f"reference = {uncertainty['groups']}; KL, NLL in nats over whole plans (docs/metrics.md); no intervals:\n"
               + metrics_table({name: {k: um[k] for k in ("mode_precision", "mode_recall", "kl", "nll")}}, fmt={"kl": plain, "nll": plain}))
-    examples = example_rows(outcome, data.action_names, int(cfg.examples))
-    for window, gt, pred, ok in examples[:5]:
-        print(f"  window {window}: {'✓' if ok else '✗'}  truth: {gt}\n{'':>{len(str(window)) + 13}}plan:  {pred}")
+    from ddn_rl.evaluation.summaries import example_plans
+
+    _, examples = example_plans(outcome.pred, outcome.gt, data.action_names, window=outcome.window, k=min(PRINTED_EXAMPLES, int(cfg.examples)))
+    for window, *_, gt, pred, ok, _right in examples:
+        print(f"  window {window}: {ok}  truth: {gt}\n{'':>{len(str(window)) + 13}}plan:  {pred}")
     return examples
 
 
-def log_evaluation(cfg, run_dir: Path, system, data, planning, walk, examples, predictions: Path, plot: Path) -> None:
-    """Metrics, example plans, the accuracy-by-step plot and the predictions file to the configured logger."""
-    from ddn_rl.training.logging import close_logger, log_artifact, log_scalars, make_logger
+def log_evaluation(cfg, run_dir: Path, checkpoint: Path, described: dict, system, data, outcome, planning, walk,
+                   predictions: Path) -> Path:
+    """Metrics, example plans, the accuracy-by-step plot (also ``accuracy_by_step.png``), the most-missed actions
+    and the predictions file to the configured logger, in the training run's group, with the checkpoint as
+    the run's input (W&B artifact lineage). Returns the plot."""
+    from ddn_rl.evaluation.plots import plot_accuracy_by_step
+    from ddn_rl.training.dashboard import log_most_missed, log_plans
+    from ddn_rl.training.logging import close_logger, log_artifact, log_scalars, make_logger, recorded_run_group, use_artifact
 
-    logger = make_logger(cfg.logger, run_dir, f"eval_{system.system_name}_T{data.horizon}", config=OmegaConf.to_container(cfg, resolve=True))
+    plot_path = run_dir / "accuracy_by_step.png"
+    config = {**OmegaConf.to_container(cfg, resolve=True), "checkpoint_used": described}
+    logger = make_logger(cfg.logger, run_dir, f"eval_{system.system_name}_T{data.horizon}", config=config,
+                         group=recorded_run_group(checkpoint.parent.parent))
     try:
+        use_artifact(logger, checkpoint, f"{system.system_name}-checkpoint", metadata=described)
         log_scalars(logger, {f"{cfg.split}/{k}": v for k, v in planning["metrics"].items()})
         if walk is not None:
             log_scalars(logger, {f"{cfg.split}/walkthrough/{k}": v for k, v in walk["metrics"].items()})
-        if logger is not None and type(logger).__name__ == "WandbLogger":
-            import wandb
-
-            logger.experiment.log({"example_plans": wandb.Table(columns=["window", "ground truth", "plan", "correct"], data=examples),
-                                   "accuracy_by_step": wandb.Image(str(plot))})
+        plans = plans_of(outcome)
+        log_plans(logger, cfg.split, plans, data, examples=int(cfg.examples), plot_path=plot_path)
+        log_most_missed(logger, cfg.split, plans, data, note=f"{cfg.split} plans of {checkpoint}: {len(outcome.gt)} windows")
         log_artifact(logger, predictions, name=f"predictions_{system.system_name}_T{data.horizon}", kind="predictions")
     finally:
         close_logger(logger)
+    if not plot_path.is_file():  # no logger: the plot is still written
+        plot_accuracy_by_step(planning["accuracy_by_step"], plot_path, title=f"{cfg.split}: accuracy by step")
+    return plot_path
 
 
 def run(cfg: DictConfig) -> Path:
@@ -249,10 +282,14 @@ def run(cfg: DictConfig) -> Path:
     check_options(cfg)
     device = make_device(cfg.device)
     run_dir = Path(os.getcwd())
-    checkpoint, system, data = load_for_evaluation(cfg, device)
+    checkpoint, system, data, described = load_for_evaluation(cfg, device)
 
     t0 = time.perf_counter()
-    outcome = collect_plans(system, data, batch_size=int(cfg.batch_size), device=device)
+    shown = ProgressWindows(data, f"planning {cfg.split}", enabled=bool(cfg.get("progress", True)))
+    try:
+        outcome = collect_plans(system, shown, batch_size=int(cfg.batch_size), device=device)
+    finally:
+        shown.close()
     plan_s = time.perf_counter() - t0
     interval = cfg.get("interval", "videos")
     miou_batch = cfg.get("miou_batch_size", 32)
@@ -260,20 +297,24 @@ def run(cfg: DictConfig) -> Path:
                                  interval=interval, miou_batch_size=None if miou_batch is None else int(miou_batch))
     walk = None
     if cfg.walkthrough and getattr(system, "supports_walkthrough", False):
-        walk = evaluate_walkthrough(system, data, batch_size=int(cfg.batch_size), seed=int(cfg.seed), confidence=float(cfg.confidence),
-                                    n_resamples=int(cfg.bootstrap_resamples), device=device, interval=interval)
+        shown = ProgressWindows(data, f"ordering {cfg.split} clips", enabled=bool(cfg.get("progress", True)))
+        try:
+            walk = evaluate_walkthrough(system, shown, batch_size=int(cfg.batch_size), seed=int(cfg.seed), confidence=float(cfg.confidence),
+                                        n_resamples=int(cfg.bootstrap_resamples), device=device, interval=interval)
+        finally:
+            shown.close()
     uncertainty = evaluate_uncertainty(outcome, data.num_actions, weights=cfg.get("plan_weights", "softmax"))
     description = describe_evaluation(describe_protocol(data.curation_config), planning["interval"], planning["metric_variants"])
-    examples = print_report(cfg, system, data, outcome, planning, walk, uncertainty, description, plan_s, device)
+    print_report(cfg, system, data, outcome, planning, walk, uncertainty, description, plan_s, device)
 
     predictions = write_predictions(run_dir / "predictions.jsonl", outcome.window, outcome.gt, outcome.pred, data.action_names,
                                     window_info=window_info(data, outcome))
-    plot = plot_accuracy_by_step(planning["accuracy_by_step"], run_dir / "accuracy_by_step.png")
-    log_evaluation(cfg, run_dir, system, data, planning, walk, examples, predictions, plot)
+    log_evaluation(cfg, run_dir, checkpoint, described, system, data, outcome, planning, walk, predictions)
     config = OmegaConf.to_container(cfg, resolve=True)
     config["data"] = {**data.curation_config.to_dict(), "cache_root": cfg.data.get("cache_root")}  # the data actually used
     results = {
         "checkpoint": str(checkpoint),
+        "checkpoint_used": described,
         "system": system.system_name,
         "split": cfg.split,
         "horizon": data.horizon,

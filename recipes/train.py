@@ -96,7 +96,7 @@ def run(cfg: DictConfig) -> Path | None:
     from ddn_rl.training import resolve_optim, train_system
     from ddn_rl.training.distributed import init_distributed, shutdown_distributed
     from ddn_rl.training.dashboard import log_curation_report
-    from ddn_rl.training.logging import close_logger, make_logger
+    from ddn_rl.training.logging import close_logger, current_run_group, make_logger
     from ddn_rl.training.rundir import claim_run_dir
     from ddn_rl.training.seeding import seed_everything
     from ddn_rl.utils.io import atomic_write_json
@@ -127,7 +127,8 @@ def run(cfg: DictConfig) -> Path | None:
             log.info("%s on %s: %d train / %d val windows, obs_dim %d, %d actions, features %s; run dir %s",
                      system.system_name, device, train.num_windows, val.num_windows, train.obs_dim,
                      train.num_actions, train.feature_source, run_dir)
-            logger = make_logger(cfg.logger, run_dir, f"{system.system_name}_T{cfg.horizon}", config=resolved)
+            logger = make_logger(cfg.logger, run_dir, f"{system.system_name}_T{cfg.horizon}", config=resolved,
+                                 group=current_run_group(run_dir))  # this run, or its -m sweep
             log_curation_report(logger, train.report)
         try:
             optim = {**OmegaConf.to_container(cfg.optim, resolve=True), "epochs": int(cfg.epochs)}

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
+import os
+import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -24,7 +28,8 @@ def run(script: str, *overrides: str, timeout=300):
 def trained(tmp_path_factory):
     base = tmp_path_factory.mktemp("eval")
     cache, train_dir = base / "cache", base / "train"
-    proc = run("train.py", *TINY_DATA, "epochs=1", "batch_size=64", "logger=none", f"data.cache_root={cache}", f"hydra.run.dir={train_dir}")
+    # the default logger: W&B offline (test_training_and_evaluation_are_linked_on_the_dashboard opens its files)
+    proc = run("train.py", *TINY_DATA, "epochs=1", "batch_size=64", f"data.cache_root={cache}", f"hydra.run.dir={train_dir}")
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     return base, cache, train_dir
 
@@ -112,3 +117,57 @@ def test_sweep_horizon_plots_each_system_and_horizon(trained):
     md = (out / "horizon_sweep.md").read_text()
     assert "T = 4" in md and "- Protocol: split" in md and "over test videos" in md
     assert results["evaluation"]["interval"]["method"] == "videos" and "split" in results["evaluation"]["protocol"]
+
+
+def test_training_and_evaluation_are_linked_on_the_dashboard(trained, tmp_path):
+    from wandb_records import offline_runs
+
+    import torch
+
+    base, cache, train_dir = trained
+    (training,) = offline_runs(train_dir)
+    # the training run: plans in words and the per-step accuracy plot at its validation, the most-missed
+    # actions and the curation report as tables, the checkpoint as an artifact
+    ((_, table),) = training.logged("val/example_plans")
+    assert table["_type"] == "table-file"
+    plans = json.loads((training.folder / "files" / table["path"]).read_text())
+    assert plans["columns"][5:7] == ["truth", "plan"] and " → " in plans["data"][0][5] and plans["data"][0][1]  # words, a task name
+    ((_, image),) = training.logged("val/accuracy_by_step")
+    assert image["_type"] == "image-file" and (training.folder / "files" / image["path"]).stat().st_size > 0
+    assert training.logged("val/most_missed_actions") and training.logged("curation_report")
+    logged = [a for a in training.logged_artifacts if a[0] == "ddn-checkpoint"]
+    assert len(logged) == 1 and training.group
+
+    out = tmp_path / "linked"
+    proc = run("evaluate.py", f"checkpoint={train_dir}", "walkthrough=false", "bootstrap_resamples=20", "progress=true",
+               f"data.cache_root={cache}", f"hydra.run.dir={out}")
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    payload = torch.load(train_dir / "checkpoints" / "best.pt", weights_only=True)
+    assert f"checkpoint: {train_dir / 'checkpoints' / 'best.pt'} (given as checkpoint=)" in proc.stdout
+    assert f"data digest {payload['data_digest']}" in proc.stdout and "training config digest " in proc.stdout
+    assert "planning test: 100%" in proc.stderr  # the progress bar
+    used = json.loads((out / "results.json").read_text())["checkpoint_used"]
+    assert used["epoch"] == 1 and used["data_digest"] == payload["data_digest"] and f"digest {used['training_config_digest']}" in proc.stdout
+    (evaluation,) = offline_runs(out)
+    assert evaluation.group == training.group  # the dashboard groups the test numbers with their training run
+    assert evaluation.used_artifacts == logged  # lineage: the very artifact (name, digest) the training logged
+    assert evaluation.logged("test/example_plans") and evaluation.logged("test/accuracy_by_step")
+    assert evaluation.logged("test/most_missed_actions") and evaluation.logged("test/success_rate")
+
+
+def test_evaluate_finds_the_newest_best_checkpoint_in_multirun_too(trained, tmp_path, monkeypatch):
+    spec = importlib.util.spec_from_file_location("evaluate_recipe", ROOT / "recipes" / "evaluate.py")
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    _, _, train_dir = trained
+    older = tmp_path / "outputs" / "train" / "ddn-T3" / "a"
+    newer = tmp_path / "multirun" / "train" / "sweep" / "0"
+    for run_dir in (older, newer):
+        shutil.copytree(train_dir / "checkpoints", run_dir / "checkpoints")
+    now = time.time()
+    os.utime(older / "checkpoints" / "best.pt", (now - 60, now - 60))
+    os.utime(newer / "checkpoints" / "best.pt", (now, now))
+    monkeypatch.chdir(tmp_path)
+    assert recipe.find_checkpoint(None) == newer / "checkpoints" / "best.pt"
+    os.utime(older / "checkpoints" / "best.pt", (now + 60, now + 60))
+    assert recipe.find_checkpoint(None) == older / "checkpoints" / "best.pt"

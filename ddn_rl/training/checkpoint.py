@@ -118,6 +118,22 @@ def _feed(h, obj) -> None:
         h.update(f"o{type(obj).__name__}:{obj!r}|".encode())
 
 
+def training_config_digest(payload: Mapping[str, Any]) -> str:
+    """A short digest of how a checkpoint's weights were trained: the system (name, resolved config, data
+    shapes, horizon), the resolved ``optim`` config and the seed. Two checkpoints of one run share it.
+
+    Examples:
+        >>> a = {"system": {"name": "ddn"}, "train_config": {"lr": 1e-3}, "extra": {"seed": 0}}
+        >>> training_config_digest(a) == training_config_digest({**a, "epoch": 7}), len(training_config_digest(a))
+        (True, 16)
+        >>> training_config_digest(a) == training_config_digest({**a, "extra": {"seed": 1}})
+        False
+    """
+    identity = {"system": payload.get("system"), "train_config": payload.get("train_config"),
+                "seed": (payload.get("extra") or {}).get("seed")}
+    return hashlib.sha256(json.dumps(identity, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
 def payload_checksums(payload: Mapping[str, Any]) -> dict[str, str]:
     """SHA-256 of the weights (``payload['model']``) and of everything else but ``checksums``."""
     weights = hashlib.sha256()

@@ -51,10 +51,11 @@ def _names(data, attr: str):
 
 
 def log_plans(logger, prefix: str, plans: Mapping[str, Any], data, step: int | None = None,
-              examples: int = VALIDATION_EXAMPLES) -> None:
+              examples: int = VALIDATION_EXAMPLES, plot_path: str | Path | None = None) -> None:
     """``<prefix>/example_plans`` (the first ``examples`` windows in words), ``<prefix>/accuracy_by_step``
     (plot) and ``<prefix>/accuracy_by_step/<t>`` (scalars, steps from 1) of ``plans`` (``pred``, ``gt`` and
-    optional ``window`` / ``task`` / ``video`` arrays); ``data`` gives ``action_names`` / ``task_names``."""
+    optional ``window`` / ``task`` / ``video`` arrays); ``data`` gives ``action_names`` / ``task_names``.
+    The plot is written to ``plot_path`` when given (kept), else to a temporary file."""
     if logger is None or not plans:
         return
     from ddn_rl.evaluation.plots import plot_accuracy_by_step
@@ -67,8 +68,11 @@ def log_plans(logger, prefix: str, plans: Mapping[str, Any], data, step: int | N
     log_table(logger, f"{prefix}/example_plans", columns, rows, step=step)
     accuracy = accuracy_by_step(plans["pred"], plans["gt"])
     log_scalars(logger, {f"{prefix}/accuracy_by_step/{t + 1}": float(a) for t, a in enumerate(accuracy)}, step=step)
+    title = f"{prefix}: accuracy by step" + ("" if step is None else f" (epoch {step})")
+    if plot_path is not None:
+        log_image(logger, f"{prefix}/accuracy_by_step", plot_accuracy_by_step(accuracy, plot_path, title=title), step=step)
+        return
     with tempfile.TemporaryDirectory(prefix="ddn_rl_plot_") as tmp:
-        title = f"{prefix}: accuracy by step" + ("" if step is None else f" (epoch {step})")
         plot = plot_accuracy_by_step(accuracy, Path(tmp) / "accuracy_by_step.png", title=title)
         log_image(logger, f"{prefix}/accuracy_by_step", plot, step=step)
 

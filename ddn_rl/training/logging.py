@@ -215,24 +215,45 @@ def _make_wandb_logger(cfg: dict, run_dir: Path, name: str, group: str | None, c
         raise LoggerSetupError(f"logger: could not start W&B in {mode} mode: {err}{hint}") from err
 
 
-def run_group(run_dir: str | os.PathLike, hydra_cfg: Mapping | None = None) -> str:
-    """The dashboard group of a training run: its multirun sweep (every job of one ``-m`` sweep shares it)
-    or, for a single run, the run itself (its evaluations join it, see ``recipes/evaluate.py``).
-
-    ``hydra_cfg`` is the run's hydra config (``HydraConfig.get()`` or ``.hydra/hydra.yaml``); without it
-    the run directory names the group.
+def run_group(run_dir: str | os.PathLike, multirun: bool = False) -> str:
+    """The dashboard group of a training run: for a single run the run itself (its evaluations join it,
+    see ``recipes/evaluate.py``), for a job of a ``-m`` sweep the sweep (every job of the sweep shares it).
 
     Examples:
         >>> run_group("outputs/train/ddn-T3/2024-01-02_03-04-05-000001")
         'ddn-T3-2024-01-02_03-04-05-000001'
-        >>> run_group("multirun/train/2024-01-02_03-04-05-000001/3",
-        ...           {"mode": "MULTIRUN", "sweep": {"dir": "multirun/train/2024-01-02_03-04-05-000001"}})
+        >>> run_group("multirun/train/2024-01-02_03-04-05-000001/3", multirun=True)
         'multirun-train-2024-01-02_03-04-05-000001'
     """
-    if hydra_cfg is not None and str(hydra_cfg.get("mode")) in ("MULTIRUN", "RunMode.MULTIRUN"):
-        sweep = Path(str((hydra_cfg.get("sweep") or {}).get("dir") or Path(run_dir).parent))
-        return "-".join(sweep.parts[-3:])
-    return "-".join(Path(run_dir).parts[-2:])
+    run_dir = Path(run_dir)
+    return "-".join(run_dir.parent.parts[-3:] if multirun else run_dir.parts[-2:])
+
+
+def current_run_group(run_dir: str | os.PathLike) -> str:
+    """:func:`run_group` of the hydra job running now (a single run when no hydra job is running)."""
+    from hydra.core.hydra_config import HydraConfig
+
+    multirun = HydraConfig.initialized() and str(HydraConfig.get().mode).endswith("MULTIRUN")
+    return run_group(run_dir, multirun=multirun)
+
+
+def recorded_run_group(run_dir: str | os.PathLike) -> str | None:
+    """The group a finished or running training run in ``run_dir`` logs under: its ``logger.group``, else
+    :func:`run_group` (read from the run's ``.hydra/`` files; None without them)."""
+    from omegaconf import OmegaConf
+
+    hydra_dir = Path(run_dir) / ".hydra"
+    if not (hydra_dir / "config.yaml").is_file():
+        return None
+    try:
+        config = OmegaConf.load(hydra_dir / "config.yaml")
+        explicit = OmegaConf.select(config, "logger.group", default=None)
+        hydra = OmegaConf.load(hydra_dir / "hydra.yaml") if (hydra_dir / "hydra.yaml").is_file() else None
+        mode = OmegaConf.select(hydra, "hydra.mode", default=None) if hydra is not None else None
+    except Exception as err:  # noqa: BLE001 - a damaged .hydra file: no group, said so
+        log.warning("%s: cannot read the run's group (%s)", hydra_dir, err)
+        return None
+    return str(explicit) if explicit else run_group(run_dir, multirun=str(mode).endswith("MULTIRUN"))
 
 
 def log_scalars(logger, metrics: Mapping[str, Any], step: int | None = None) -> None:
@@ -362,16 +383,29 @@ def use_artifact(logger, path: str | os.PathLike, name: str, kind: str = "model"
     """Record that the run reads the file at ``path`` (e.g. the checkpoint an evaluation plans with).
 
     W&B: ``run.use_artifact`` of an artifact with the ``name`` and the contents the training run logged
-    it with, so the synced dashboard links the two runs (artifact lineage; offline runs record it and
-    ``wandb sync`` resolves it by digest). Other backends: the path as text (``input_<name>``).
+    it with (the same digest), so the dashboard links the two runs (artifact lineage). W&B refuses
+    ``use_artifact`` offline; there the run records what ``use_artifact`` of a new artifact records
+    online (the artifact, marked to be used once committed), which ``wandb sync`` uploads as the run's
+    input. The path is also written to the run's summary (``input_<name>``). Other backends: the path as
+    text (``input_<name>``).
     """
     if logger is None:
         return
     path = Path(path)
-    if backend_of(logger) == "wandb":
-        logger.experiment.use_artifact(_checkpoint_artifact(path, name, kind, metadata))
+    if backend_of(logger) != "wandb":
+        log_text(logger, f"input_{name}", str(path.resolve()))
         return
-    log_text(logger, f"input_{name}", str(path.resolve()))
+    run = logger.experiment
+    artifact = _checkpoint_artifact(path, name, kind, metadata)
+    run.summary[f"input_{name}"] = str(path.resolve())
+    if not getattr(run.settings, "_offline", False):
+        run.use_artifact(artifact)
+        return
+    record_use = getattr(run, "_log_artifact", None)  # what use_artifact(draft artifact) calls online
+    if record_use is None:
+        log.warning("this wandb version offers no offline use of artifacts: %s is named in the summary only", path)
+        return
+    record_use(artifact, is_user_created=True, use_after_commit=True)
 
 
 def close_logger(logger) -> None:
