@@ -9,8 +9,10 @@ defaults:
 
 horizons: [3, 4, 5, 6]
 systems: [ddn, retrieval]
-model_overrides: {}     # {system: {key: value}} merged into configs/model/<system>.yaml
-checkpoints: {}         # {system: {T: path}}: load these instead of training
+# null, not {}: a command-line mapping (`'checkpoints={ddn: {3: path}}'`) then replaces it; an empty {} is a
+# closed struct node hydra refuses to add keys to ("Key 'ddn' is not in struct")
+model_overrides: null   # {system: {key: value}} merged into configs/model/<system>.yaml
+checkpoints: null       # {system: {T: path}}: load these instead of training
 epochs: 25              # per trainable system and horizon
 batch_size: 256
 eval_batch_size: 1024

@@ -328,6 +328,25 @@ def describe_comparison(cfg: DictConfig, records: list[dict], confidence: float)
     return describe_evaluation(describe_protocol(CurationConfig.from_mapping(cfg.data)), interval, per_run.get("metric_variants"))
 
 
+#: the tables' names on the dashboard and their bar plots (``<name>.png`` in the run directory), and the
+#: metrics shown in % (the others: Hamming distance in clips, KL and NLL in nats)
+TABLE_NAMES = ("table1_planning", "table2_walkthrough", "table3_uncertainty")
+PERCENT_METRICS = ("success_rate", "mean_accuracy", "miou", "pairwise_accuracy", "mode_precision", "mode_recall")
+
+
+def log_tables(logger, run_dir: Path, *tables, title: str) -> None:
+    """Tables 1-3 (``(agg {T: {system: cells}}, systems, metrics)`` each) as dashboard tables and bar plots,
+    the plots also as ``table<n>_*.png`` in the run directory."""
+    from ddn_rl.training.dashboard import log_results_table
+
+    for name, (agg, systems, metrics) in zip(TABLE_NAMES, tables):
+        results = {SYSTEM_LABELS.get(s, s): {h: agg[h][s] for h in sorted(agg) if s in agg[h]} for s in systems}
+        results = {label: cells for label, cells in results.items() if cells}
+        if results:
+            log_results_table(logger, name, results, metrics, percent=[m for m in metrics if m in PERCENT_METRICS],
+                              title=f"{name.split('_', 1)[1]} ({title})", plot_path=run_dir / f"{name}.png")
+
+
 def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
     """Everything :func:`main` does, callable from tests and notebooks; returns the results dict."""
     import torch
@@ -446,6 +465,8 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
         log_text(logger, "table2_walkthrough", md2)
         if md3:
             log_text(logger, "table3_uncertainty", md3)
+        log_tables(logger, run_dir, (table1, planning, PLANNING_METRICS), (table2, walkthrough, WALKTHROUGH_METRICS),
+                   (table3, planning, UNCERTAINTY_METRICS), title=", ".join(sources) + " features")
         final = {}
         for table, agg in (("planning", table1), ("walkthrough", table2)):
             for h, by_system in agg.items():

@@ -3,9 +3,11 @@ test split, and plot SR, mAcc and mIoU against T (the paper's bar plot).
 
     python recipes/sweep_horizon.py
     python recipes/sweep_horizon.py horizons=[3,4] epochs=5 logger=none
+    python recipes/sweep_horizon.py 'checkpoints={ddn: {3: outputs/train/ddn-T3/<run>/checkpoints/best.pt}}'
 
 Writes ``horizon_sweep.png``, ``horizon_sweep.md`` and ``results.json`` (last, atomically) in the
-run directory, and logs the metrics and the plot to W&B (offline by default). The tables and
+run directory, and logs the metrics, the numbers as a table (``horizon_sweep``) and the plot
+(``horizon_sweep_plot``) to W&B (offline by default). The tables and
 results.json state the protocol, the interval method (90 % bootstrap over test videos) and the metric
 variants.
 """
@@ -29,9 +31,19 @@ log = logging.getLogger("sweep_horizon")
 METRICS = ("success_rate", "mean_accuracy", "miou")
 
 
+def mapping_of(cfg: DictConfig, key: str, shape: str) -> dict:
+    """``cfg[key]`` as a plain dict (null: empty); anything but a mapping is refused naming the key."""
+    node = cfg.get(key)
+    if node is None:
+        return {}
+    if not isinstance(node, DictConfig):
+        raise ValueError(f"{key}: expected a mapping {shape}, got {node!r}")
+    return OmegaConf.to_container(node, resolve=True)
+
+
 def run(cfg: DictConfig) -> Path:
     from ddn_rl.pipeline import make_splits, model_config, train_and_evaluate
-    from ddn_rl.evaluation.plots import plot_metric_vs_horizon
+    from ddn_rl.training.dashboard import log_results_table
     from ddn_rl.data.curation import CurationConfig, describe_protocol
     from ddn_rl.evaluation.report import describe_evaluation, evaluation_note, metrics_table, write_results
     from ddn_rl.training.logging import close_logger, log_scalars, make_logger
@@ -48,8 +60,11 @@ def run(cfg: DictConfig) -> Path:
     run_dir = Path(os.getcwd())
     root = cfg.data.get("cache_root")
     root = hydra.utils.to_absolute_path(root) if root else None
-    checkpoints = OmegaConf.to_container(cfg.checkpoints, resolve=True) or {}
-    overrides = OmegaConf.to_container(cfg.model_overrides, resolve=True) or {}
+    checkpoints = mapping_of(cfg, "checkpoints", "{system: {T: path}}")
+    overrides = mapping_of(cfg, "model_overrides", "{system: {key: value}}")
+    for name, per_horizon in checkpoints.items():
+        if not isinstance(per_horizon, dict):
+            raise ValueError(f"checkpoints.{name}: expected {{T: path}}, got {per_horizon!r}")
     optim = {**OmegaConf.to_container(cfg.optim, resolve=True), "epochs": int(cfg.epochs)}
     logger = make_logger(cfg.logger, run_dir, "sweep_horizon", config=OmegaConf.to_container(cfg, resolve=True))
     records, curves, feature_source = [], {s: {} for s in systems}, None
@@ -71,7 +86,7 @@ def run(cfg: DictConfig) -> Path:
                 log_scalars(logger, {f"T{horizon}/{name}/{k}": m[k] for k in METRICS})
                 print(f"T={horizon} {name}: " + "  ".join(f"{k} {100 * m[k]:.2f}" for k in METRICS))
         title = f"{'stand-in (' + feature_source + ')' if feature_source.startswith('standin') else 'real'} CrossTask features"
-        plot = plot_metric_vs_horizon(curves, run_dir / "horizon_sweep.png", metrics=METRICS, title=title)
+        plot = log_results_table(logger, "horizon_sweep", curves, METRICS, title=title, plot_path=run_dir / "horizon_sweep.png")
         tables = [f"## T = {h}\n\n" + metrics_table({s: curves[s][h] for s in systems}, metrics=METRICS) for h in horizons]
         first = records[0]["planning"]
         description = describe_evaluation(describe_protocol(CurationConfig.from_mapping(cfg.data)), first["interval"],
@@ -79,10 +94,6 @@ def run(cfg: DictConfig) -> Path:
         md = atomic_write_text(run_dir / "horizon_sweep.md", f"# Horizon sweep ({title})\n\n" + evaluation_note(description)
                                + f"\n\nCells: % [{int(round(100 * float(cfg.confidence)))} % interval over that T's test videos].\n\n"
                                + "\n\n".join(tables) + "\n")
-        if logger is not None and type(logger).__name__ == "WandbLogger":
-            import wandb
-
-            logger.experiment.log({"horizon_sweep": wandb.Image(str(plot))})
     finally:
         close_logger(logger)
     print("\n" + md.read_text())

@@ -46,6 +46,13 @@ def test_smoke_comparison_writes_both_tables(smoke_run):
     assert "interval over training seeds and test videos" in text and "- Protocol: split" in text
     assert "## Table 3: probabilistic plans" in text and "no intervals" in text
     assert "wrote" in proc.stdout
+    # the logger (CSV here) gets each table as a table and its bar plot; the plots are also in the run dir
+    for name, labels in (("table1_planning", PLANNERS), ("table2_walkthrough", WALKERS), ("table3_uncertainty", ["ddn"])):
+        (table,) = run_dir.glob(f"csv/*/tables/{name}/final.csv")
+        rows = table.read_text().splitlines()
+        assert rows[0].startswith("system,T,") and len(rows) - 1 >= len(labels) and ",3," in rows[1]
+        assert list(run_dir.glob(f"csv/*/images/{name}_plot/final.png")) and (run_dir / f"{name}.png").stat().st_size > 0
+    assert "| DDN |" in text and any(r.startswith("DDN,3,") for r in next(run_dir.glob("csv/*/tables/table1_planning/final.csv")).read_text().splitlines())
 
 
 @pytest.mark.slow  # recipe subprocess runs

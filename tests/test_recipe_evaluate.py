@@ -105,14 +105,20 @@ def test_evaluate_bad_inputs_are_clear(trained, tmp_path):
 
 
 def test_sweep_horizon_plots_each_system_and_horizon(trained):
-    base, cache, _ = trained
+    base, cache, train_dir = trained
     out = base / "sweep"
-    proc = run("sweep_horizon.py", *TINY_DATA, "horizons=[3,4]", "epochs=1", "batch_size=64", "logger=none", "n_resamples=50",
-               f"data.cache_root={cache}", f"hydra.run.dir={out}")
+    best = train_dir / "checkpoints" / "best.pt"  # the documented override: DDN at T=3 loaded, not trained
+    proc = run("sweep_horizon.py", *TINY_DATA, "horizons=[3,4]", "epochs=1", "batch_size=64", "logger=csv", "n_resamples=50",
+               f"checkpoints={{ddn: {{3: {best}}}}}", f"data.cache_root={cache}", f"hydra.run.dir={out}")
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     results = json.loads((out / "results.json").read_text())
     got = {(r["system"], r["horizon"]) for r in results["records"]}
     assert got == {("ddn", 3), ("ddn", 4), ("retrieval", 3), ("retrieval", 4)}
+    loaded = [r for r in results["records"] if r["system"] == "ddn" and r["horizon"] == 3]
+    assert loaded[0]["checkpoint"] == str(best)
+    # the logger gets the numbers as a table and the plot
+    (table,) = out.glob("csv/*/tables/horizon_sweep/final.csv")
+    assert len(table.read_text().splitlines()) == 1 + 4 and list(out.glob("csv/*/images/horizon_sweep_plot/final.png"))
     assert (out / "horizon_sweep.png").stat().st_size > 0
     md = (out / "horizon_sweep.md").read_text()
     assert "T = 4" in md and "- Protocol: split" in md and "over test videos" in md
@@ -171,3 +177,13 @@ def test_evaluate_finds_the_newest_best_checkpoint_in_multirun_too(trained, tmp_
     assert recipe.find_checkpoint(None) == newer / "checkpoints" / "best.pt"
     os.utime(older / "checkpoints" / "best.pt", (now + 60, now + 60))
     assert recipe.find_checkpoint(None) == older / "checkpoints" / "best.pt"
+
+
+def test_the_documented_sweep_checkpoints_override_composes():
+    # docs/evaluation.md and configs/sweep_horizon.yaml: 'checkpoints={ddn: {3: .../best.pt}}' (was "Key 'ddn' is not in struct")
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        cfg = compose(config_name="sweep_horizon", overrides=["checkpoints={ddn: {3: outputs/train/ddn-T3/x/checkpoints/best.pt}}",
+                                                              "model_overrides={ddn: {latent_dim: 16}}"])
+    assert cfg.checkpoints.ddn[3] == "outputs/train/ddn-T3/x/checkpoints/best.pt" and cfg.model_overrides.ddn.latent_dim == 16

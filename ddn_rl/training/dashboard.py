@@ -7,7 +7,9 @@ of the validation split each time, so their plans can be followed across epochs)
 accuracy plot and ``<prefix>/accuracy_by_step/<t>`` scalars; at the end of training, the most-missed
 actions of the selected epoch's validation (of the last validation when the selected one was before a
 resume). :func:`log_plans` and :func:`log_most_missed` log the same for any split (the evaluation
-recipe's test split); :func:`log_curation_report` the curation report as a table (and as JSON text).
+recipe's test split); :func:`log_curation_report` the curation report as a table (and as JSON text);
+:func:`log_results_table` a results table (systems × horizons × metrics, with intervals) as a table and
+its bar plot (``recipes/compare.py``'s Tables 1–3, ``recipes/sweep_horizon.py``).
 
 Examples:
     >>> import os, tempfile
@@ -29,13 +31,13 @@ from __future__ import annotations
 
 import tempfile
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from ddn_rl.training.logging import log_image, log_scalars, log_table, log_text
 
-__all__ = ["ValidationDashboard", "log_plans", "log_most_missed", "log_curation_report"]
+__all__ = ["ValidationDashboard", "log_plans", "log_most_missed", "log_curation_report", "log_results_table"]
 
 #: example plans per validation table (the first windows of the split)
 VALIDATION_EXAMPLES = 16
@@ -101,6 +103,53 @@ def log_curation_report(logger, report: Mapping[str, Any] | None) -> None:
     if rows:
         log_table(logger, "curation_report", columns, rows)
     log_text(logger, "curation_report_json", report)
+
+
+def _cell(value) -> tuple[float, float, float]:
+    if isinstance(value, (tuple, list)):
+        mean, low, high = (list(value) + [float("nan")] * 2)[:3]
+        return float(mean), float(low), float(high)
+    return float(value), float("nan"), float("nan")
+
+
+def log_results_table(logger, name: str, results: Mapping[str, Mapping[int, Mapping[str, Any]]], metrics: Sequence[str],
+                      percent: bool | Sequence[str] = True, title: str | None = None,
+                      plot_path: str | Path | None = None) -> Path | None:
+    """``results`` = ``{system: {T: {metric: value | (value, low, high)}}}`` as the table ``name`` (a row per
+    system and T: each metric with its interval bounds, NaN where none) and its bar plot ``<name>_plot``
+    (:func:`~ddn_rl.evaluation.plots.plot_metric_vs_horizon`: a panel per metric, bars grouped by T, error
+    bars = the intervals; ``percent``: the metrics shown in %). The plot is written to ``plot_path`` when
+    given, also without a logger; returns it.
+
+    Examples:
+        >>> import os, tempfile
+        >>> from ddn_rl.training.logging import make_logger
+        >>> logger = make_logger({"backend": "csv"}, tempfile.mkdtemp(), "demo")
+        >>> path = log_results_table(logger, "table1", {"DDN": {3: {"success_rate": (0.12, 0.1, 0.14)}}}, ["success_rate"])
+        >>> print(open(os.path.join(logger.experiment.log_dir, "tables", "table1", "final.csv")).read().strip())
+        system,T,success_rate,success_rate low,success_rate high
+        DDN,3,0.12,0.1,0.14
+    """
+    if not results or (logger is None and plot_path is None):
+        return None
+    from ddn_rl.evaluation.plots import plot_metric_vs_horizon
+
+    columns = ["system", "T", *[c for m in metrics for c in (m, f"{m} low", f"{m} high")]]
+    rows = []
+    for system, by_horizon in results.items():
+        for horizon in sorted(by_horizon, key=int):
+            cells = by_horizon[horizon]
+            rows.append([str(system), int(horizon), *[v for m in metrics for v in (_cell(cells[m]) if m in cells else (float("nan"),) * 3)]])
+    log_table(logger, name, columns, rows)
+    if plot_path is not None:
+        plot = plot_metric_vs_horizon(results, plot_path, metrics=metrics, title=title, percent=percent)
+        log_image(logger, f"{name}_plot", plot)
+        return plot
+    if logger is not None:
+        with tempfile.TemporaryDirectory(prefix="ddn_rl_plot_") as tmp:
+            log_image(logger, f"{name}_plot", plot_metric_vs_horizon(results, Path(tmp) / f"{name}.png", metrics=metrics,
+                                                                     title=title, percent=percent))
+    return None
 
 
 class ValidationDashboard:
