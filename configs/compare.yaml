@@ -7,6 +7,7 @@ defaults:
   - logger: wandb        # offline W&B by default (configs/logger/); logger=none to skip
   - _self_
   - compare: full        # full | quick | smoke (configs/compare/)
+  - override hydra/help: recipe   # --help lists only this recipe's groups (overrides come last)
 
 horizons: [3, 4]
 seeds: [0, 1, 2]

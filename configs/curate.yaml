@@ -2,6 +2,7 @@
 # where the cache lives:  python recipes/curate.py [data=plate] [horizon=6] [data.split=random ...]
 defaults:
   - data: default       # curation options (configs/data/default.yaml) + data.cache_root
+  - override hydra/help: recipe   # --help lists only this recipe's groups
   - _self_
 
 horizon: 3              # T: steps per window (the cache is keyed by it)

@@ -6,6 +6,7 @@
 defaults:
   - data: default
   - logger: wandb
+  - override hydra/help: recipe   # --help lists only this recipe's groups
   - _self_
 
 checkpoint: null        # .pt file or training run directory; null = the newest best.pt under outputs/train or

@@ -5,6 +5,7 @@
 defaults:
   - data: default       # the queries' data (a checkpoint's own data options are not read: set them to match)
   - model: ddn          # the DDN trained first when checkpoint=null
+  - override hydra/help: recipe   # --help lists only this recipe's groups
   - _self_
 
 horizon: 3

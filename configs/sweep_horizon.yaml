@@ -5,6 +5,7 @@ defaults:
   - data: default
   - optim: default
   - logger: wandb
+  - override hydra/help: recipe   # --help lists only this recipe's groups
   - _self_
 
 horizons: [3, 4, 5, 6]

@@ -5,6 +5,7 @@ defaults:
   - model: ddn          # ddn | ddn_paper | ddn_no_t | ddn_no_p | any baseline of configs/model/
   - optim: default      # Adam 1e-4, ReduceLROnPlateau(0.5, 5), model selection, early stopping
   - logger: wandb       # wandb (offline by default) | csv | none
+  - override hydra/help: recipe   # --help lists only this recipe's groups
   - _self_
 
 horizon: 3              # T: steps per plan; the data are curated for it (cached per horizon)

@@ -21,6 +21,10 @@ import warnings
 import hydra
 from omegaconf import DictConfig
 
+from ddn_rl.utils.recipe_help import install as install_help  # noqa: E402
+
+install_help()  # --help lists only this recipe's config groups (configs/hydra/help/recipe.yaml)
+
 warnings.filterwarnings("ignore", message=".*inherits from WeightUpdaterBase is deprecated.*", category=DeprecationWarning)
 log = logging.getLogger("curate")
 

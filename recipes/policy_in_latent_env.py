@@ -28,6 +28,10 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as recipes/train.py: spin
 import hydra  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
+from ddn_rl.utils.recipe_help import install as install_help  # noqa: E402
+
+install_help()  # --help lists only this recipe's config groups (configs/hydra/help/recipe.yaml)
+
 warnings.filterwarnings("ignore", message=".*inherits from WeightUpdaterBase is deprecated.*", category=DeprecationWarning)
 warnings.filterwarnings("ignore", message="No target network updater has been associated")
 log = logging.getLogger("policy_in_latent_env")
