@@ -113,5 +113,5 @@ def test_bad_config_values_are_named_and_leave_no_results(recipe, cache_root, tm
 @pytest.mark.slow  # recipe subprocess runs
 def test_unknown_top_level_key_is_rejected_by_hydra(tmp_path, cache_root):
     proc = run_recipe(tmp_path / "run", cache_root, "epoch=3")
-    assert proc.returncode != 0 and "epoch" in proc.stderr
+    assert proc.returncode == 1 and "epoch" in proc.stderr  # hydra's refusal: status 1 (the recipe's own: 2, README)
     assert not (tmp_path / "run" / "results.json").exists()
