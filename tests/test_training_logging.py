@@ -147,3 +147,17 @@ def test_mlflow_logger_records_metrics_tables_and_images(tmp_path):
     assert "val/success_rate" in run.data.metrics
     artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
     assert {"tables", "images"} <= artifacts
+
+
+def test_an_evaluation_finds_the_group_its_training_run_logged_under(tmp_path):
+    from ddn_rl.training.logging import recorded_run_group
+
+    single, job = tmp_path / "outputs" / "train" / "ddn-T3" / "run1", tmp_path / "multirun" / "train" / "sweepA" / "3"
+    for run_dir, mode, group in ((single, "RUN", "null"), (job, "MULTIRUN", "null"), (tmp_path / "named", "RUN", "mine")):
+        (run_dir / ".hydra").mkdir(parents=True)
+        (run_dir / ".hydra" / "config.yaml").write_text(f"logger:\n  group: {group}\n")
+        (run_dir / ".hydra" / "hydra.yaml").write_text(f"hydra:\n  mode: {mode}\n")
+    assert recorded_run_group(single) == "ddn-T3-run1"  # a single run is its own group
+    assert recorded_run_group(job) == "multirun-train-sweepA"  # every job of a sweep shares the sweep's
+    assert recorded_run_group(tmp_path / "named") == "mine"  # an explicit logger.group wins
+    assert recorded_run_group(tmp_path / "elsewhere") is None  # a .pt away from its run: no group
