@@ -24,7 +24,8 @@ def cache_root(tmp_path_factory):
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory, cache_root):
     run_dir = tmp_path_factory.mktemp("compare") / "run"
-    cmd = [sys.executable, str(RECIPE), "compare=smoke", f"data.cache_root={cache_root}", f"hydra.run.dir={run_dir}", "logger=csv"]
+    # logger.backend=csv: a value override applies after the smoke preset (whose logger.backend is none)
+    cmd = [sys.executable, str(RECIPE), "compare=smoke", f"data.cache_root={cache_root}", f"hydra.run.dir={run_dir}", "logger.backend=csv"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return run_dir, proc

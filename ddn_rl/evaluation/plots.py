@@ -22,7 +22,9 @@ from ddn_rl.utils.io import atomic_path
 
 __all__ = ["plot_metric_vs_horizon", "plot_accuracy_by_step"]
 
-_TITLES = {"success_rate": "Success rate", "mean_accuracy": "Mean accuracy", "miou": "mIoU"}
+_TITLES = {"success_rate": "Success rate", "mean_accuracy": "Mean accuracy", "miou": "mIoU",
+           "hamming_distance": "Hamming distance (clips)", "pairwise_accuracy": "Pairwise accuracy",
+           "mode_precision": "ModePrec", "mode_recall": "ModeRec", "kl": "KL (nats)", "nll": "NLL (nats)"}
 
 
 def _cell(cell: Any) -> tuple[float, float | None, float | None]:
@@ -102,7 +104,8 @@ def plot_metric_vs_horizon(
         ax.set_ylabel(f"{_TITLES.get(metric, metric)}{' (%)' if metric in in_percent else ''}")
         ax.set_ylim(bottom=0)
         ax.grid(axis="y", alpha=0.3)
-    axes[0].legend(fontsize="small")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside right upper", fontsize="small")  # beside the panels, never over a bar
     if title:
         fig.suptitle(title)
     path = Path(path)
