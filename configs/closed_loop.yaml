@@ -7,6 +7,7 @@ defaults:
   - optim: default
   - _self_
   - closed_loop: full
+  - override hydra/help: recipe   # --help lists only this recipe's groups (overrides come last)
 
 horizons: [3]
 seeds: [0, 1, 2]

@@ -35,6 +35,10 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import hydra  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
+from ddn_rl.utils.recipe_help import install as install_help  # noqa: E402
+
+install_help()  # --help lists only this recipe's config groups (configs/hydra/help/recipe.yaml)
+
 warnings.filterwarnings("ignore", message=".*inherits from WeightUpdaterBase is deprecated.*", category=DeprecationWarning)
 log = logging.getLogger("closed_loop")
 

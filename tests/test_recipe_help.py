@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-GROUPS = {"data", "model", "optim", "logger", "compare"}
+GROUPS = {"data", "model", "optim", "logger", "compare", "closed_loop"}
 OWN = {
     "train": {"data", "model", "optim", "logger"},
     "evaluate": {"data", "logger"},
@@ -17,6 +17,7 @@ OWN = {
     "sweep_horizon": {"data", "optim", "logger"},
     "curate": {"data"},
     "policy_in_latent_env": {"data", "model"},
+    "closed_loop": {"data", "optim", "closed_loop"},
 }
 
 
