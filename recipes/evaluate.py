@@ -228,7 +228,10 @@ def print_report(cfg, system, data, outcome, planning, walk, uncertainty, descri
         print("features: real CrossTask features")
     print(f"\nProcedure planning, % with {level} % bootstrap intervals over test {units}:\n" + metrics_table(headline))
     batch_label = "mIoU (whole split as one batch)" if miou_batch is None else f"mIoU (batch of {int(miou_batch)})"
-    print("\nNamed variants (docs/metrics.md), no intervals:\n" + metrics_table(variants, labels={"miou/batch": batch_label}))
+    cumulative = planning["metric_variants"].get("miou/cumulative_batch_size")
+    cumulative_label = "mIoU (cumulative, whole split)" if cumulative is None else f"mIoU (cumulative, batch of {int(cumulative)})"
+    print("\nNamed variants (docs/metrics.md), no intervals:\n"
+          + metrics_table(variants, labels={"miou/batch": batch_label, "miou/cumulative": cumulative_label}))
     if walk is not None:
         wm, wi = walk["metrics"], walk["intervals"]
         print(f"\nWalkthrough planning, {level} % bootstrap intervals over test {units}:\n" + metrics_table(

@@ -139,6 +139,11 @@ def test_evaluate_planning_reports_its_interval_and_variants():
     assert res["metrics"]["miou/batch"] < whole  # batches of 32 pool fewer ids than one batch of 200
     assert res["metric_variants"]["miou/batch_size"] == 32 and "id numbering" in res["metric_variants"]["miou/bitwise"]
     assert evaluate_planning(out, n_resamples=50, miou_batch_size=None)["metrics"]["miou/batch"] == whole
+    # SCHEMA's cumulative mIoU: batches of 256 consecutive windows (here one batch of 200), in the split's order
+    assert res["metrics"]["miou/cumulative"] == miou(pred, gt, variant="cumulative", batch_size=256)
+    assert res["metric_variants"]["miou/cumulative_batch_size"] == 256 and "SCHEMA" in res["metric_variants"]["miou/cumulative"]
+    small = evaluate_planning(out, n_resamples=50, cumulative_batch_size=16)
+    assert small["metrics"]["miou/cumulative"] == miou(pred, gt, variant="cumulative", batch_size=16)
     no_video = PlanningOutcome(window=np.arange(200), task=np.zeros(200, dtype=int), gt=gt, pred=pred)
     assert evaluate_planning(no_video, n_resamples=50)["interval"]["method"] == "windows"  # said, not hidden
     kept = evaluate_planning(out, n_resamples=50, keep_per_window=True)

@@ -51,9 +51,10 @@ def test_reversed_plan_every_variant():
     assert mean_accuracy(PRED_123, GT_321, variant="macro_precision") == pytest.approx(1 / 3)
     assert miou(PRED_123, GT_321) == 1.0
     assert miou(PRED_123, GT_321, variant="batch") == 1.0
+    assert miou(PRED_123, GT_321, variant="cumulative") == 1.0
     assert (1 & 3) + (2 & 2) + (3 & 1) == 4 and (1 | 3) + (2 | 2) + (3 | 1) == 8
     assert miou(PRED_123, GT_321, variant="bitwise") == 0.5
-    # with P3IV's 1-based numbering: [2,3,4] vs [4,3,2] -> (0 + 3 + 0) / (6 + 3 + 6)
+    # the same plans with every id shifted by one: [2,3,4] vs [4,3,2] -> (0 + 3 + 0) / (6 + 3 + 6)
     assert miou(PRED_123, GT_321, variant="bitwise", id_offset=1) == pytest.approx(3 / 15)
     assert first_step_accuracy(PRED_123, GT_321) == 0.0
     assert last_step_accuracy(PRED_123, GT_321) == 0.0
@@ -66,6 +67,7 @@ def test_reversed_plan_every_variant():
             "mean_accuracy/macro_precision": 1 / 3,
             "miou": 1.0,
             "miou/batch": 1.0,
+            "miou/cumulative": 1.0,
             "miou/bitwise": 0.5,
             "first_step_accuracy": 0.0,
             "last_step_accuracy": 0.0,

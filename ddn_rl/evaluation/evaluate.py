@@ -41,6 +41,9 @@ from ddn_rl.metrics.planning import PER_SAMPLE_METRIC_KEYS, accuracy_by_step, mi
 #: PDPP's MIoU1 batch: its evaluation batch of 256 windows over 8 GPUs, i.e. 32 per GPU, in the
 #: shuffled order of its DistributedSampler.
 MIOU_BATCH_SIZE = 32
+#: SCHEMA's evaluation batch (``scripts/eval_crosstask.sh``: 256, one GPU), taken in dataset order
+#: (its test loader does not shuffle): the batches of ``miou/cumulative``.
+MIOU_CUMULATIVE_BATCH_SIZE = 256
 from ddn_rl.metrics.walkthrough import hamming_distance, pairwise_accuracy, walkthrough_metrics
 
 
@@ -203,11 +206,14 @@ def interval_record(method: str, confidence: float, n_resamples: int, groups, n:
     }
 
 
-def metric_variants(miou_batch_size: int | None = MIOU_BATCH_SIZE, seed: int = 0) -> dict:
+def metric_variants(miou_batch_size: int | None = MIOU_BATCH_SIZE, seed: int = 0,
+                    cumulative_batch_size: int | None = MIOU_CUMULATIVE_BATCH_SIZE) -> dict:
     """How each named variant was computed (written next to the numbers; ``docs/metrics.md``)."""
     batch = ("the whole split as one batch" if miou_batch_size is None else
              f"batches of {miou_batch_size} windows in a random order (seed {seed}), averaged weighted by batch size "
              "(PDPP's MIoU1: 256 per evaluation step over 8 GPUs = 32 per GPU, shuffled)")
+    cumulative = ("the whole split as one batch" if cumulative_batch_size is None else
+                  f"batches of {cumulative_batch_size} consecutive windows in the split's order")
     return {
         "success_rate": "every step right, mean over windows",
         "mean_accuracy": "per-position accuracy over all N·T positions",
@@ -215,6 +221,10 @@ def metric_variants(miou_batch_size: int | None = MIOU_BATCH_SIZE, seed: int = 0
         "miou": "set IoU per window, mean over windows (PDPP's MIoU2)",
         "miou/batch": "set IoU of all ids pooled over " + batch,
         "miou/batch_size": miou_batch_size,
+        "miou/cumulative": "SCHEMA's non-Viterbi accuracy() mIoU: window i scores the set IoU of the ids pooled over "
+                           "windows 0…i of its batch, mean over windows, over " + cumulative
+                           + " (SCHEMA: 256 per batch, test loader not shuffled)",
+        "miou/cumulative_batch_size": cumulative_batch_size,
         "miou/bitwise": "bitwise AND/OR of the ids per window, mean over windows, on this vocabulary's 0-based ids "
                         "(depends on the id numbering; not comparable with P3IV's or SCHEMA's numbers)",
         "first_step_accuracy": "first action right", "last_step_accuracy": "last action right",
@@ -229,13 +239,15 @@ def evaluate_planning(
     interval: str = "videos",
     miou_batch_size: int | None = MIOU_BATCH_SIZE,
     keep_per_window: bool = False,
+    cumulative_batch_size: int | None = MIOU_CUMULATIVE_BATCH_SIZE,
 ) -> dict:
     """Every named metric, a bootstrap interval for each per-window metric, and accuracy by step.
 
     ``interval='videos'`` (default) resamples test videos (all windows of a video together, from
     ``outcome.video``); ``'windows'`` resamples windows i.i.d. (understates the error). ``miou/batch`` is
     computed over batches of ``miou_batch_size`` windows in a seeded random order (``None``: the whole
-    split as one batch). ``result["interval"]`` and ``result["metric_variants"]`` say how. With
+    split as one batch), ``miou/cumulative`` over batches of ``cumulative_batch_size`` consecutive windows
+    in the split's order (SCHEMA's). ``result["interval"]`` and ``result["metric_variants"]`` say how. With
     ``keep_per_window`` the per-window values and video ids are kept under ``"per_window"`` and
     ``"video"`` (numpy arrays; for aggregating over seeds, not for results files).
     """
@@ -243,6 +255,7 @@ def evaluate_planning(
     metrics = planning_metrics(outcome.pred, outcome.gt)
     order = np.random.default_rng(seed).permutation(len(outcome.gt))
     metrics["miou/batch"] = miou(outcome.pred[order], outcome.gt[order], variant="batch", batch_size=miou_batch_size)
+    metrics["miou/cumulative"] = miou(outcome.pred, outcome.gt, variant="cumulative", batch_size=cumulative_batch_size)
     per_window = per_sample_metrics(outcome.pred, outcome.gt)
     intervals = {
         key: list(bootstrap_interval(per_window[key], confidence=confidence, n_resamples=n_resamples, seed=seed, groups=groups))
@@ -253,7 +266,7 @@ def evaluate_planning(
         "intervals": intervals,
         "confidence": confidence,
         "interval": interval_record(method, confidence, n_resamples, groups, len(outcome.gt)),
-        "metric_variants": metric_variants(miou_batch_size, seed),
+        "metric_variants": metric_variants(miou_batch_size, seed, cumulative_batch_size),
         "accuracy_by_step": accuracy_by_step(outcome.pred, outcome.gt).tolist(),
         "num_windows": int(outcome.gt.shape[0]),
         "horizon": int(outcome.gt.shape[1]),

@@ -52,6 +52,7 @@ DEFAULT_LABELS = {
     "mean_accuracy/macro_precision": "mAcc (macro prec.)",
     "miou": "mIoU",
     "miou/batch": "mIoU (batch)",
+    "miou/cumulative": "mIoU (cumulative)",
     "miou/bitwise": "mIoU (bitwise)",
     "first_step_accuracy": "a_1 acc",
     "last_step_accuracy": "a_T acc",
@@ -292,7 +293,8 @@ def describe_evaluation(protocol: Mapping[str, str] | None, interval: Mapping[st
     return {"protocol": dict(protocol or {}), "interval": dict(interval or {}), "metric_variants": dict(variants or {})}
 
 
-def evaluation_note(description: Mapping[str, Any], variants: Sequence[str] = ("miou/batch", "miou/bitwise")) -> str:
+def evaluation_note(description: Mapping[str, Any],
+                    variants: Sequence[str] = ("miou/batch", "miou/cumulative", "miou/bitwise")) -> str:
     """``describe_evaluation``'s dict as Markdown lines for the head of a table.
 
     Examples:

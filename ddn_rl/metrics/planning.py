@@ -17,6 +17,9 @@ key                                 definition
 ``miou``                            per-window set IoU, averaged over windows (default)
 ``miou/batch``                      one set IoU over all ids of a batch (PlaTe, PDPP's MIoU1);
                                     depends on the batch size (the evaluation records it)
+``miou/cumulative``                 SCHEMA's non-Viterbi ``accuracy()``: in each batch, window i scores
+                                    the set IoU of the ids pooled over windows 0…i; the mean over
+                                    all windows (batch size recorded, as for ``miou/batch``)
 ``miou/bitwise``                    ``(pred & gt).sum() / (pred | gt).sum()`` per window, averaged
                                     (the formula of P3IV's and SCHEMA's headline numbers; *not* a set
                                     IoU, and its value depends on the id numbering)
@@ -55,7 +58,7 @@ __all__ = [
 ]
 
 MEAN_ACCURACY_VARIANTS = ("per_step", "macro_precision")
-MIOU_VARIANTS = ("per_sample", "batch", "bitwise")
+MIOU_VARIANTS = ("per_sample", "batch", "cumulative", "bitwise")
 
 #: the keys of :func:`planning_metrics`, in reporting order
 PLANNING_METRIC_KEYS = (
@@ -64,6 +67,7 @@ PLANNING_METRIC_KEYS = (
     "mean_accuracy/macro_precision",
     "miou",
     "miou/batch",
+    "miou/cumulative",
     "miou/bitwise",
     "first_step_accuracy",
     "last_step_accuracy",
@@ -221,6 +225,39 @@ def _set_iou_batch(p: np.ndarray, g: np.ndarray) -> float:
     return np.intersect1d(ps, gs).size / np.union1d(ps, gs).size
 
 
+def _first_windows(x: np.ndarray, batch: np.ndarray, top: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(keys, window)``: each (batch, id) pair of ``x`` once as ``batch * top + id``, sorted, and the
+    first window of the batch that holds it."""
+    keys = np.repeat(batch, x.shape[1]) * top + x.ravel()
+    uniq, first = np.unique(keys, return_index=True)  # first position in row-major (= window) order
+    return uniq, first // x.shape[1]
+
+
+def _set_iou_cumulative(p: np.ndarray, g: np.ndarray, batch_size: int) -> np.ndarray:
+    """Per window i: the set IoU of the ids pooled over the windows of its batch up to i (i included).
+
+    An id enters the pooled predicted set at the first window of the batch that predicts it (``pw``),
+    the pooled ground-truth set at the first that holds it (``gw``); it is in the intersection from
+    ``max(pw, gw)`` on and in the union from ``min(pw, gw)`` on. Counting these entries per window and
+    summing them within each batch gives both sizes for every window at once.
+    """
+    n = len(p)
+    batch = np.arange(n) // batch_size
+    top = int(max(p.max(), g.max())) + 1
+    pk, pw = _first_windows(p, batch, top)
+    gk, gw = _first_windows(g, batch, top)
+    _, ip, ig = np.intersect1d(pk, gk, assume_unique=True, return_indices=True)
+    later = np.maximum(pw[ip], gw[ig])  # ids on both sides: the window that completes the pair
+    inter_add = np.bincount(later, minlength=n)
+    union_add = np.bincount(pw, minlength=n) + np.bincount(gw, minlength=n) - inter_add  # both sides: once
+    pad = (-n) % batch_size
+
+    def running(add: np.ndarray) -> np.ndarray:  # a cumulative sum that restarts at every batch
+        return np.concatenate([add, np.zeros(pad, add.dtype)]).reshape(-1, batch_size).cumsum(axis=1).ravel()[:n]
+
+    return running(inter_add) / running(union_add)  # the union holds window i's ids: never 0
+
+
 def miou(
     pred: Any,
     gt: Any,
@@ -229,12 +266,10 @@ def miou(
     batch_size: int | None = None,
     id_offset: int = 0,
 ) -> float | np.ndarray:
-    """Intersection over union of predicted and ground-truth actions, in three named variants.
+    """Intersection over union of predicted and ground-truth actions, in four named variants.
 
     ``variant="per_sample"`` (default): for each window ``|set(pred) ∩ set(gt)| / |set(pred) ∪ set(gt)|``,
-    averaged over windows (PDPP's MIoU2). Order-free and repeat-free. (SCHEMA's non-Viterbi
-    ``accuracy()`` is a different quantity: its sets are never cleared between windows, so window i scores
-    the pooled ids of windows 0…i of the batch; it is not implemented.)
+    averaged over windows (PDPP's MIoU2). Order-free and repeat-free.
 
     ``variant="batch"``: one set IoU over *all* ids of a batch — the set of every action predicted
     anywhere in the batch against the set of every ground-truth action of the batch (PlaTe; PDPP's
@@ -242,6 +277,14 @@ def miou(
     otherwise the windows are cut into consecutive batches of ``batch_size`` (the last may be smaller)
     and the per-batch values are averaged with weights = windows per batch, as PDPP's ``AverageMeter``
     does. No per-window value exists: ``per_sample`` is refused.
+
+    ``variant="cumulative"``: SCHEMA's non-Viterbi ``accuracy()`` mIoU. Its loop adds each window's
+    ids to two sets that are never cleared within a batch, so window i of a batch scores the set IoU
+    of the ids pooled over windows 0…i of that batch; a batch scores the mean of these, and batches are
+    averaged weighted by their size (its ``AverageMeter``), i.e. the mean over all windows of the
+    running IoU. It depends on the batch size and on the window order: ``batch_size`` and the cut into
+    consecutive batches as for ``"batch"`` (SCHEMA evaluates in dataset order, 256 per batch).
+    ``per_sample`` is refused (a window's value depends on the windows before it).
 
     ``variant="bitwise"``: per window ``Σ_t (pred_t & gt_t) / Σ_t (pred_t | gt_t)`` with ``&``/``|`` the
     bitwise AND/OR of the integer ids, averaged over windows. This is ``acc_iou(pred, gt,
@@ -266,6 +309,9 @@ def miou(
         0.6
         >>> miou([[1, 2], [3, 4]], [[1, 5], [4, 3]], variant="batch", batch_size=1)  # (1/3 + 1) / 2
         0.6666666666666666
+        >>> # window 0: {1,2} vs {1,5} = 1/3; window 1 pools {1,2,3,4} vs {1,3,4,5} = 3/5
+        >>> round(miou([[1, 2], [3, 4]], [[1, 5], [4, 3]], variant="cumulative"), 4)  # (1/3 + 3/5) / 2
+        0.4667
     """
     if variant not in MIOU_VARIANTS:
         raise ValueError(f"miou: unknown variant {variant!r}; choose one of {MIOU_VARIANTS}")
@@ -281,12 +327,14 @@ def miou(
         iou = np.divide(inter, union, out=np.ones(len(a)), where=union > 0)
         return _reduce(iou, per_sample)
     if per_sample:
-        raise ValueError("miou(variant='batch') is one value per batch; per_sample is not defined")
+        raise ValueError(f"miou(variant={variant!r}) pools ids across windows; per_sample is not defined")
     n = len(p)
+    if batch_size is not None and (int(batch_size) != batch_size or batch_size < 1):
+        raise ValueError(f"miou: batch_size must be a positive integer or None, got {batch_size!r}")
+    if variant == "cumulative":
+        return float(_set_iou_cumulative(p, g, n if batch_size is None else int(batch_size)).mean())
     if batch_size is None:
         return float(_set_iou_batch(p, g))
-    if int(batch_size) != batch_size or batch_size < 1:
-        raise ValueError(f"miou: batch_size must be a positive integer or None, got {batch_size!r}")
     bs = int(batch_size)
     starts = range(0, n, bs)
     values = np.array([_set_iou_batch(p[s : s + bs], g[s : s + bs]) for s in starts])
@@ -358,6 +406,7 @@ _METRICS: dict[str, Callable[..., float]] = {
     "mean_accuracy/macro_precision": lambda p, g, **kw: mean_accuracy(p, g, variant="macro_precision"),
     "miou": lambda p, g, **kw: miou(p, g),
     "miou/batch": lambda p, g, batch_size=None, **kw: miou(p, g, variant="batch", batch_size=batch_size),
+    "miou/cumulative": lambda p, g, batch_size=None, **kw: miou(p, g, variant="cumulative", batch_size=batch_size),
     "miou/bitwise": lambda p, g, id_offset=0, **kw: miou(p, g, variant="bitwise", id_offset=id_offset),
     "first_step_accuracy": lambda p, g, **kw: first_step_accuracy(p, g),
     "last_step_accuracy": lambda p, g, **kw: last_step_accuracy(p, g),
@@ -379,8 +428,8 @@ def planning_metric(key: str, pred: Any, gt: Any, batch_size: int | None = None,
 def planning_metrics(pred: Any, gt: Any, batch_size: int | None = None, id_offset: int = 0) -> dict[str, float]:
     """Every named variant, keyed as :data:`PLANNING_METRIC_KEYS` (values are fractions in [0, 1]).
 
-    ``batch_size`` only affects ``"miou/batch"`` (None: the whole input is one batch); ``id_offset``
-    only affects ``"miou/bitwise"``.
+    ``batch_size`` only affects ``"miou/batch"`` and ``"miou/cumulative"`` (None: the whole input is one
+    batch); ``id_offset`` only affects ``"miou/bitwise"``.
 
     Examples:
         >>> m = planning_metrics([[1, 2, 3], [4, 5, 6]], [[1, 2, 3], [4, 5, 0]])

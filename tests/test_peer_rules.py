@@ -1,0 +1,152 @@
+"""Every "equals peer X" claim of docs/metrics.md, checked against X's rule.
+
+Each reference below restates, in plain Python loops, the evaluation rule of a peer release as read in
+its code (PDPP ``inference.py`` ``accuracy2`` and ``uncertain.py``; SCHEMA ``metrics.py`` ``accuracy``,
+``acc_iou``, ``mean_category_acc`` and the ``AverageMeter`` of its ``main.py`` loop; P3IV uses the
+same ``acc_iou``). They are written for these tests, not copied: slow, literal, one window at a time.
+The project's vectorised metrics must give the same numbers on small random data.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ddn_rl.metrics.planning import first_step_accuracy, last_step_accuracy, mean_accuracy, miou, success_rate
+from ddn_rl.metrics.uncertainty import mode_precision, mode_recall, uncertainty_metrics
+
+
+def _batches(n: int, batch_size: int):
+    """Consecutive batches in dataset order, the last one smaller (a DataLoader with shuffle=False)."""
+    return [range(s, min(s + batch_size, n)) for s in range(0, n, batch_size)]
+
+
+def _average_meter(values, sizes) -> float:
+    """The releases' AverageMeter: ``update(value, n)`` for each batch, then ``sum / count``."""
+    total = count = 0.0
+    for v, n in zip(values, sizes):
+        total += v * n
+        count += n
+    return total / count
+
+
+def _schema_accuracy_miou(pred, gt, batch_size: int) -> float:
+    """SCHEMA ``metrics.accuracy``'s MIoU over a loader of ``batch_size``: two sets per batch, never
+    cleared inside it; each window appends the IoU of the sets so far; the batch's value is their mean;
+    batches are averaged by the AverageMeter (weight = batch size). In fractions, not percent."""
+    values, sizes = [], []
+    for rows in _batches(len(gt), batch_size):
+        pred_set, target_set, ious = set(), set(), []
+        for i in rows:
+            pred_set.update(pred[i].tolist())
+            target_set.update(gt[i].tolist())
+            ious.append(len(pred_set & target_set) / len(pred_set | target_set))
+        values.append(sum(ious) / len(ious))
+        sizes.append(len(rows))
+    return _average_meter(values, sizes)
+
+
+def _pdpp_accuracy2(pred, gt, batch_size: int) -> dict:
+    """PDPP ``inference.accuracy2`` per batch (``test``'s loop, AverageMeter over batches): acc1 over the
+    batch's positions, SR, MIoU1 (one set of 1-tuples of ids over the whole batch), MIoU2 (per window,
+    sets cleared after each), first / last action accuracy. Fractions."""
+    out = {k: [] for k in ("acc1", "sr", "miou1", "miou2", "a0", "aT")}
+    sizes = []
+    for rows in _batches(len(gt), batch_size):
+        p, g = pred[list(rows)], gt[list(rows)]
+        flat_p, flat_g = p.reshape(-1), g.reshape(-1)
+        out["acc1"].append(sum(int(a == b) for a, b in zip(flat_p, flat_g)) / len(flat_g))
+        out["sr"].append(sum(all(a == b for a, b in zip(u, v)) for u, v in zip(p, g)) / len(g))
+        pred_set = {(int(a),) for a in flat_p}
+        target_set = {(int(a),) for a in flat_g}
+        out["miou1"].append(len(pred_set & target_set) / len(pred_set | target_set))
+        total = 0.0
+        for u, v in zip(p, g):
+            s_p, s_g = set(u.tolist()), set(v.tolist())
+            total += len(s_p & s_g) / len(s_p | s_g)
+        out["miou2"].append(total / len(g))
+        out["a0"].append(float(np.mean([u[0] == v[0] for u, v in zip(p, g)])))
+        out["aT"].append(float(np.mean([u[-1] == v[-1] for u, v in zip(p, g)])))
+        sizes.append(len(rows))
+    return {k: _average_meter(v, sizes) for k, v in out.items()}
+
+
+def _acc_iou_per_window(pred, gt) -> np.ndarray:
+    """``acc_iou(pred, gt, aggregate=False)`` of SCHEMA and P3IV: ``(Σ_t p & g + ε) / (Σ_t p | g + ε)``."""
+    eps = 1e-6
+    return np.array([(sum(int(a) & int(b) for a, b in zip(u, v)) + eps) / (sum(int(a) | int(b) for a, b in zip(u, v)) + eps)
+                     for u, v in zip(pred, gt)])
+
+
+def _random_plans(seed: int, n: int = 90, t: int = 3, a: int = 12):
+    rng = np.random.default_rng(seed)
+    gt = rng.integers(0, a, size=(n, t))
+    pred = np.where(rng.random((n, t)) < 0.45, gt, rng.integers(0, a, size=(n, t)))
+    return pred, gt
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("batch_size", [1, 7, 32, 256])
+def test_cumulative_miou_is_schemas_accuracy_miou(seed, batch_size):
+    pred, gt = _random_plans(seed, n=[90, 41, 200, 5][seed], t=[3, 4, 3, 1][seed])
+    assert miou(pred, gt, variant="cumulative", batch_size=batch_size) == pytest.approx(
+        _schema_accuracy_miou(pred, gt, batch_size), rel=1e-12)
+
+
+def test_cumulative_miou_depends_on_order_and_batch_size():
+    pred, gt = _random_plans(5, n=120)
+    one = miou(pred, gt, variant="cumulative")  # the whole input as one batch
+    assert one == pytest.approx(_schema_accuracy_miou(pred, gt, 120))
+    assert miou(pred, gt, variant="cumulative", batch_size=1) == pytest.approx(miou(pred, gt))  # = per-window IoU
+    order = np.random.default_rng(0).permutation(120)
+    assert miou(pred[order], gt[order], variant="cumulative", batch_size=32) != pytest.approx(
+        miou(pred, gt, variant="cumulative", batch_size=32))
+    with pytest.raises(ValueError, match="per_sample"):
+        miou(pred, gt, variant="cumulative", per_sample=True)
+    with pytest.raises(ValueError, match="batch_size"):
+        miou(pred, gt, variant="cumulative", batch_size=0)
+
+
+@pytest.mark.parametrize("batch_size", [5, 32])
+def test_pdpp_accuracy2_rules(batch_size):
+    """acc1 = mean_accuracy, SR, MIoU1 = miou/batch, MIoU2 = miou, a0 / aT, all over PDPP's batches."""
+    pred, gt = _random_plans(1, n=101)
+    ref = _pdpp_accuracy2(pred, gt, batch_size)
+    assert mean_accuracy(pred, gt) == pytest.approx(ref["acc1"])
+    assert success_rate(pred, gt) == pytest.approx(ref["sr"])
+    assert miou(pred, gt, variant="batch", batch_size=batch_size) == pytest.approx(ref["miou1"])
+    assert miou(pred, gt) == pytest.approx(ref["miou2"])
+    assert first_step_accuracy(pred, gt) == pytest.approx(ref["a0"])
+    assert last_step_accuracy(pred, gt) == pytest.approx(ref["aT"])
+
+
+def test_bitwise_miou_is_the_releases_acc_iou():
+    pred, gt = _random_plans(2, n=80, a=40)
+    pred[0], gt[0] = 0, 0  # union 0: ε / ε = 1
+    assert miou(pred, gt, variant="bitwise") == pytest.approx(_acc_iou_per_window(pred, gt).mean(), abs=1e-6)
+    # SCHEMA's mean_category_acc (its Viterbi accuracy) is the per-position accuracy
+    assert mean_accuracy(pred, gt) == pytest.approx(float((gt == pred).mean()))
+
+
+def _release_mode_metrics(samples, gt):
+    """PDPP ``uncertain.test`` (SCHEMA ``eval_uncertain``): for each test window, the reference plans are
+    every test plan with the same first and last action; ModePrec = share of the samples equal to one of
+    them, ModeRec = share of the reference plans (duplicates kept) found among the samples, and the
+    number of distinct reference plans ("len_unique"). Means over windows."""
+    prec, rec, unique = [], [], []
+    for i in range(len(gt)):
+        ref = gt[(gt[:, [0, -1]] == gt[i, [0, -1]]).all(axis=1)]
+        unique.append(len(np.unique(ref, axis=0)))
+        prec.append(sum((s == ref).all(axis=1).any() for s in samples[i]) / len(samples[i]))
+        rec.append(sum((r == samples[i]).all(axis=1).any() for r in ref) / len(ref))
+    return np.mean(prec), np.mean(rec), np.mean(unique)
+
+
+def test_mode_metrics_are_the_releases():
+    rng = np.random.default_rng(4)
+    gt = rng.integers(0, 4, size=(60, 3))
+    samples = np.where(rng.random((60, 8, 3)) < 0.6, gt[rng.integers(0, 60, size=(60, 8))], rng.integers(0, 4, size=(60, 8, 3)))
+    prec, rec, unique = _release_mode_metrics(samples, gt)
+    assert mode_precision(samples, gt) == pytest.approx(prec)
+    assert mode_recall(samples, gt, count_duplicates=True) == pytest.approx(rec)
+    assert uncertainty_metrics(samples, gt, num_actions=4)["reference_modes"] == pytest.approx(unique)
