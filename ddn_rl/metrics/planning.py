@@ -15,7 +15,7 @@ key                                 definition
 ``mean_accuracy``                   per-step accuracy over all N·T positions (default)
 ``mean_accuracy/macro_precision``   P3IV's "accuracy": macro-averaged precision over positions
 ``miou``                            per-window set IoU, averaged over windows (default)
-``miou/batch``                      one set IoU over all ids of a batch (PlaTe, PDPP's MIoU1);
+``miou/batch``                      one set IoU over all ids of a batch (PDPP's MIoU1);
                                     depends on the batch size (the evaluation records it)
 ``miou/cumulative``                 SCHEMA's non-Viterbi ``accuracy()``: in each batch, window i scores
                                     the set IoU of the ids pooled over windows 0…i; the mean over
@@ -272,8 +272,8 @@ def miou(
     averaged over windows (PDPP's MIoU2). Order-free and repeat-free.
 
     ``variant="batch"``: one set IoU over *all* ids of a batch — the set of every action predicted
-    anywhere in the batch against the set of every ground-truth action of the batch (PlaTe; PDPP's
-    MIoU1). It grows with the batch size. With ``batch_size=None`` the whole input is one batch;
+    anywhere in the batch against the set of every ground-truth action of the batch (PDPP's MIoU1;
+    PDPP reuses code from PlaTe, whose own rule was not checked). It grows with the batch size. With ``batch_size=None`` the whole input is one batch;
     otherwise the windows are cut into consecutive batches of ``batch_size`` (the last may be smaller)
     and the per-batch values are averaged with weights = windows per batch, as PDPP's ``AverageMeter``
     does. No per-window value exists: ``per_sample`` is refused.
