@@ -114,8 +114,9 @@ def train_and_evaluate(
     logger=None,
     progress: bool = False,
 ) -> dict:
-    """Train ``name`` (or load ``checkpoint``) and return its record: planning (and walkthrough) results."""
-    from ddn_rl.evaluation.evaluate import collect_plans, evaluate_planning, evaluate_walkthrough
+    """Train ``name`` (or load ``checkpoint``) and return its record: planning results, the probabilistic
+    metrics of its K plans where it returns them (``uncertainty``), and walkthrough results."""
+    from ddn_rl.evaluation.evaluate import collect_plans, evaluate_planning, evaluate_uncertainty, evaluate_walkthrough
 
     system, record = train_or_load(name, model_cfg, optim_cfg, splits, horizon, run_dir, seed=seed, device=device,
                                    checkpoint=checkpoint, logger=logger, progress=progress)
@@ -125,6 +126,9 @@ def train_and_evaluate(
     if getattr(system, "supports_planning", True):
         outcome = collect_plans(system, test, batch_size=eval_batch_size, device=device)
         record["planning"] = evaluate_planning(outcome, **kwargs)
+        uncertainty = evaluate_uncertainty(outcome, test.num_actions, **kwargs)  # None: no K plans
+        if uncertainty is not None:
+            record["uncertainty"] = uncertainty
     if walkthrough and system.supports_walkthrough:
         record["walkthrough"] = evaluate_walkthrough(system, test, batch_size=eval_batch_size, device=device, **kwargs)
     record["eval_s"] = time.perf_counter() - t1

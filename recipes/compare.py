@@ -60,7 +60,7 @@ log = logging.getLogger("compare")
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 PLANNING_METRICS = ("success_rate", "mean_accuracy", "miou")
-UNCERTAINTY_METRICS = ("mode_precision", "mode_recall", "kl", "nll")
+UNCERTAINTY_METRICS = ("mode_precision", "mode_recall", "kl", "nll", "kl/pdpp", "nll/pdpp")
 WALKTHROUGH_METRICS = ("hamming_distance", "pairwise_accuracy")
 #: systems whose plans are random draws from a ``model.seed`` stream (the comparison sets it to the run's seed)
 SEEDED_SAMPLERS = ("random", "diffusion")
@@ -189,7 +189,9 @@ def run_one(
     if plans:
         outcome = collect_plans(system, test, batch_size=int(cfg.eval_batch_size), device=device)  # with the start's frames when kept
         record["planning"] = evaluate_planning(outcome, **eval_kwargs)
-        uncertainty = evaluate_uncertainty(outcome, test.num_actions)  # systems that return their K best plans
+        uncertainty = evaluate_uncertainty(outcome, test.num_actions, confidence=float(cfg.confidence),  # systems that return
+                                           n_resamples=int(cfg.n_resamples), seed=int(cfg.eval_seed),  # their K best plans
+                                           keep_resamples=True)  # resampled values for the interval over seeds (popped later)
         if uncertainty is not None:
             record["uncertainty"] = uncertainty
     if "walkthrough" in tables:
@@ -212,9 +214,9 @@ def reusable_checkpoint(cfg: DictConfig, horizon: int, seed: int, name: str) -> 
 def split_per_window(record: dict, store: dict) -> None:
     """Move the per-window values of ``record`` into ``store[(table, T, system)]`` (a list over seeds)
     and the windows' video ids into ``store[(table, T)]``; results files keep only the aggregates."""
-    for table in ("planning", "walkthrough"):
-        if table in record and "per_window" in record[table]:
-            store.setdefault((table, record["horizon"], record["system"]), []).append(record[table].pop("per_window"))
+    for table, key in (("planning", "per_window"), ("walkthrough", "per_window"), ("uncertainty", "resamples")):
+        if table in record and key in record[table]:
+            store.setdefault((table, record["horizon"], record["system"]), []).append(record[table].pop(key))
             store[(table, record["horizon"])] = record[table].pop("video")
 
 
@@ -223,13 +225,16 @@ def aggregate(records: list[dict], table: str, metrics: tuple[str, ...], confide
     """``{T: {system: {metric: (mean, low, high)}}}`` over seeds, for one table.
 
     With the per-window values of every seed (``per_window``, from :func:`split_per_window`) the interval
-    is :func:`~ddn_rl.metrics.bootstrap.seed_video_interval` (seeds + test videos); without them the
-    Student-t interval over seeds alone (:func:`~ddn_rl.metrics.aggregate_over_seeds`).
+    is :func:`~ddn_rl.metrics.bootstrap.seed_video_interval` (seeds + test videos); for the uncertainty
+    table, whose metrics are recomputed on each resample, ``per_window`` holds each seed's resampled
+    values (the same resamples for every seed) and the interval is
+    :func:`~ddn_rl.metrics.bootstrap.seed_resample_interval`. Without them: the Student-t interval over
+    seeds alone (:func:`~ddn_rl.metrics.aggregate_over_seeds`).
     """
     import numpy as np
 
     from ddn_rl.metrics import aggregate_over_seeds
-    from ddn_rl.metrics.bootstrap import seed_video_interval
+    from ddn_rl.metrics.bootstrap import group_index, seed_resample_interval, seed_video_interval
 
     grouped: dict[int, dict[str, list[dict]]] = {}
     for r in records:
@@ -241,13 +246,18 @@ def aggregate(records: list[dict], table: str, metrics: tuple[str, ...], confide
         if not values or len(values) != len(per_seed):
             return aggregate_over_seeds(per_seed, confidence=confidence)
         groups = per_window.get((table, h))
+        if table == "uncertainty":  # resampled values of recomputed metrics
+            n_units = group_index(groups, len(groups))[1] if groups is not None else None
+            n_units = n_units or next(r[table]["num_windows"] for r in records if table in r and r["horizon"] == h)
+            return {m: seed_resample_interval([s[m] for s in per_seed], np.stack([v[m] for v in values]), n_units,
+                                              confidence=confidence) for m in metrics}
         return {m: seed_video_interval(np.stack([v[m] for v in values]), groups, confidence=confidence,
                                        n_resamples=n_resamples, seed=seed) for m in metrics}
 
     def clipped(cells: dict) -> dict:  # a t-interval can leave the metric's range: clip it for display
         out = {}
         for m, (mean, low, high) in cells.items():
-            top = math.inf if m == "hamming_distance" else 1.0
+            top = math.inf if m == "hamming_distance" or m.startswith(("kl", "nll")) else 1.0
             out[m] = (mean, low if math.isnan(low) else min(max(low, 0.0), top), high if math.isnan(high) else min(max(high, 0.0), top))
         return out
 
@@ -255,16 +265,6 @@ def aggregate(records: list[dict], table: str, metrics: tuple[str, ...], confide
         h: {name: clipped(over_seeds(h, name, per_seed)) for name, per_seed in systems.items()}
         for h, systems in grouped.items()
     }
-
-
-def mean_over_seeds(records: list[dict], table: str, metrics: tuple[str, ...]) -> dict:
-    """``{T: {system: {metric: mean}}}`` over seeds, without intervals (the probabilistic table)."""
-    grouped: dict[int, dict[str, list[dict]]] = {}
-    for r in records:
-        if table in r:
-            grouped.setdefault(r["horizon"], {}).setdefault(r["system"], []).append(r[table]["metrics"])
-    return {h: {name: {m: sum(x[m] for x in runs) / len(runs) for m in metrics} for name, runs in systems.items()}
-            for h, systems in grouped.items()}
 
 
 def cpu_model() -> str:
@@ -357,6 +357,7 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
 
     from ddn_rl.data.curation import DATASET_LABELS, CurationConfig
     from ddn_rl.evaluation.report import evaluation_note, plain, write_results
+    from ddn_rl.metrics.bootstrap import INTERVAL_METHODS
     from ddn_rl.training.logging import close_logger, log_scalars, log_text, make_logger
     from ddn_rl.utils.io import atomic_write_text
     from ddn_rl.utils.recipe import make_device
@@ -412,9 +413,9 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
         table2 = aggregate(records, "walkthrough", WALKTHROUGH_METRICS, confidence, **agg_kwargs)
         md1 = render_table(table1, planning, PLANNING_METRICS) if table1 else ""
         md2 = render_table(table2, walkthrough, WALKTHROUGH_METRICS, fmt={"hamming_distance": plain}) if table2 else ""
-        table3 = mean_over_seeds(records, "uncertainty", UNCERTAINTY_METRICS)
+        table3 = aggregate(records, "uncertainty", UNCERTAINTY_METRICS, confidence, **agg_kwargs)
         md3 = render_table(table3, [n for n in planning if any(n in t for t in table3.values())], UNCERTAINTY_METRICS,
-                           fmt={"kl": plain, "nll": plain}) if table3 else ""
+                           fmt={m: plain for m in UNCERTAINTY_METRICS if m.startswith(("kl", "nll"))}) if table3 else ""
         k_plans = sorted({r["uncertainty"]["k"] for r in records if "uncertainty" in r})
         elapsed = time.perf_counter() - t_start
         sources = sorted({d["feature_source"] for d in data_info.values()})
@@ -440,9 +441,12 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
                 md2,
                 "## Table 3: probabilistic plans (test split)" if md3 else "",
                 (f"The K = {', '.join(map(str, k_plans))} best plans of each window's planner, weighted by the softmax of their "
-                 "scores (the diffusion planner's K samples have equal scores: each weighs 1/K); reference = the ground truth of the windows with the same first and last action (the releases' "
-                 "grouping); ModePrec, ModeRec in %, KL and NLL in nats over whole plans (docs/metrics.md). "
-                 "Cells: mean over seeds, **no intervals**. Systems that return a single plan are not listed.") if md3 else "",
+                 "scores (the diffusion planner's K samples have equal scores: each weighs 1/K); reference = the ground "
+                 "truth of the windows with the same first and last action (the releases' grouping); ModePrec, ModeRec in "
+                 "%, KL and NLL in nats over whole plans, (release) = the PDPP/SCHEMA formula (docs/metrics.md). Cells: "
+                 "mean over seeds [" + f"{int(round(100 * confidence))}% interval: "
+                 + INTERVAL_METHODS["seeds+videos/recomputed"] + "; every metric recomputed on each resample of test "
+                 "videos, the references included]. Systems that return a single plan are not listed.") if md3 else "",
                 md3,
             )
             if part
@@ -472,7 +476,7 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
         log_tables(logger, run_dir, (table1, planning, PLANNING_METRICS), (table2, walkthrough, WALKTHROUGH_METRICS),
                    (table3, planning, UNCERTAINTY_METRICS), title=", ".join(sources) + " features")
         final = {}
-        for table, agg in (("planning", table1), ("walkthrough", table2)):
+        for table, agg in (("planning", table1), ("walkthrough", table2), ("uncertainty", table3)):
             for h, by_system in agg.items():
                 for name, cells in by_system.items():
                     for m, (mean, low, high) in cells.items():

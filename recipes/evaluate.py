@@ -239,10 +239,13 @@ def print_report(cfg, system, data, outcome, planning, walk, uncertainty, descri
                     "pairwise_accuracy": (wm["pairwise_accuracy"], *wi["pairwise_accuracy"])}},
             fmt={"hamming_distance": plain}))
     if uncertainty is not None:
-        um = uncertainty["metrics"]
+        um, ui = uncertainty["metrics"], uncertainty["intervals"]
+        keys = ("mode_precision", "mode_recall", "kl", "nll", "kl/pdpp", "nll/pdpp")
         print(f"\nProbabilistic plans: the K = {uncertainty['k']} best plans per window, weights = {uncertainty['weights_description']}; "
-              f"reference = {uncertainty['groups']}; KL, NLL in nats over whole plans (docs/metrics.md); no intervals:\n"
-              + metrics_table({name: {k: um[k] for k in ("mode_precision", "mode_recall", "kl", "nll")}}, fmt={"kl": plain, "nll": plain}))
+              f"reference = {uncertainty['groups']}; KL, NLL in nats over whole plans, /pdpp = the release formula "
+              f"(docs/metrics.md); {level} % intervals: {uncertainty['interval']['description']}:\n"
+              + metrics_table({name: {k: (um[k], *ui[k]) for k in keys}},
+                              fmt={k: plain for k in keys if k.startswith(("kl", "nll"))}))
     from ddn_rl.evaluation.summaries import example_plans
 
     _, examples = example_plans(outcome.pred, outcome.gt, data.action_names, window=outcome.window, k=min(PRINTED_EXAMPLES, int(cfg.examples)))
@@ -310,7 +313,9 @@ def run(cfg: DictConfig) -> Path:
                                         n_resamples=int(cfg.bootstrap_resamples), device=device, interval=interval)
         finally:
             shown.close()
-    uncertainty = evaluate_uncertainty(outcome, data.num_actions, weights=cfg.get("plan_weights", "softmax"))
+    uncertainty = evaluate_uncertainty(outcome, data.num_actions, weights=cfg.get("plan_weights", "softmax"),
+                                       confidence=float(cfg.confidence), n_resamples=int(cfg.bootstrap_resamples),
+                                       seed=int(cfg.seed), interval=interval)
     description = describe_evaluation(describe_protocol(data.curation_config), planning["interval"], planning["metric_variants"])
     print_report(cfg, system, data, outcome, planning, walk, uncertainty, description, plan_s, device)
 

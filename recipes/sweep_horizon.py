@@ -1,5 +1,6 @@
 """Sweep the planning horizon: train (or load) DDN and the retrieval baseline for T = 3 … 6, plan the
-test split, and plot SR, mAcc and mIoU against T (the paper's bar plot).
+test split, and plot SR, mAcc and mIoU against T (the paper's bar plot); systems that return their K
+best plans also get the probabilistic metrics (ModePrec, ModeRec, KL, NLL) per T.
 
     python recipes/sweep_horizon.py
     python recipes/sweep_horizon.py horizons=[3,4] epochs=5 logger=none
@@ -8,8 +9,8 @@ test split, and plot SR, mAcc and mIoU against T (the paper's bar plot).
 Writes ``horizon_sweep.png``, ``horizon_sweep.md`` and ``results.json`` (last, atomically) in the
 run directory, and logs the metrics, the numbers as a table (``horizon_sweep``) and the plot
 (``horizon_sweep_plot``) to W&B (offline by default). The tables and
-results.json state the protocol, the interval method (90 % bootstrap over test videos) and the metric
-variants.
+results.json state the protocol, the interval method (90 % bootstrap over test videos; for the
+probabilistic metrics, recomputed on each resample) and the metric variants.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ warnings.filterwarnings("ignore", message=".*inherits from WeightUpdaterBase is 
 log = logging.getLogger("sweep_horizon")
 
 METRICS = ("success_rate", "mean_accuracy", "miou")
+UNCERTAINTY_METRICS = ("mode_precision", "mode_recall", "kl", "nll", "kl/pdpp", "nll/pdpp")
 
 
 def mapping_of(cfg: DictConfig, key: str, shape: str) -> dict:
@@ -49,7 +51,7 @@ def run(cfg: DictConfig) -> Path:
     from ddn_rl.pipeline import make_splits, model_config, train_and_evaluate
     from ddn_rl.training.dashboard import log_results_table
     from ddn_rl.data.curation import CurationConfig, describe_protocol
-    from ddn_rl.evaluation.report import describe_evaluation, evaluation_note, metrics_table, write_results
+    from ddn_rl.evaluation.report import describe_evaluation, evaluation_note, metrics_table, plain, write_results
     from ddn_rl.training.logging import close_logger, log_scalars, make_logger
     from ddn_rl.utils.io import atomic_write_text
     from ddn_rl.utils.recipe import make_device
@@ -72,6 +74,7 @@ def run(cfg: DictConfig) -> Path:
     optim = {**OmegaConf.to_container(cfg.optim, resolve=True), "epochs": int(cfg.epochs)}
     logger = make_logger(cfg.logger, run_dir, "sweep_horizon", config=OmegaConf.to_container(cfg, resolve=True))
     records, curves, feature_source = [], {s: {} for s in systems}, None
+    probabilistic = {s: {} for s in systems}  # {system: {T: {metric: (value, low, high)}}} where it returns K plans
     try:
         for horizon in horizons:
             splits = make_splits(cfg.data, horizon, int(cfg.batch_size), cache_root=root, progress=bool(cfg.progress))
@@ -88,10 +91,27 @@ def run(cfg: DictConfig) -> Path:
                 m, iv = rec["planning"]["metrics"], rec["planning"]["intervals"]
                 curves[name][horizon] = {k: (m[k], *iv[k]) for k in METRICS}
                 log_scalars(logger, {f"T{horizon}/{name}/{k}": m[k] for k in METRICS})
-                print(f"T={horizon} {name}: " + "  ".join(f"{k} {100 * m[k]:.2f}" for k in METRICS))
+                line = "  ".join(f"{k} {100 * m[k]:.2f}" for k in METRICS)
+                if "uncertainty" in rec:
+                    um, ui = rec["uncertainty"]["metrics"], rec["uncertainty"]["intervals"]
+                    probabilistic[name][horizon] = {k: (um[k], *ui[k]) for k in UNCERTAINTY_METRICS}
+                    log_scalars(logger, {f"T{horizon}/{name}/uncertainty/{k}": um[k] for k in UNCERTAINTY_METRICS})
+                    line += f"  mode_precision {100 * um['mode_precision']:.2f}  mode_recall {100 * um['mode_recall']:.2f}  kl {um['kl']:.2f}"
+                print(f"T={horizon} {name}: {line}")
         title = f"{'stand-in (' + feature_source + ')' if feature_source.startswith('standin') else 'real'} CrossTask features"
         plot = log_results_table(logger, "horizon_sweep", curves, METRICS, title=title, plot_path=run_dir / "horizon_sweep.png")
-        tables = [f"## T = {h}\n\n" + metrics_table({s: curves[s][h] for s in systems}, metrics=METRICS) for h in horizons]
+        divergence_fmt = {k: plain for k in UNCERTAINTY_METRICS if k.startswith(("kl", "nll"))}
+        tables = []
+        for h in horizons:
+            table = f"## T = {h}\n\n" + metrics_table({s: curves[s][h] for s in systems}, metrics=METRICS)
+            rows = {s: probabilistic[s][h] for s in systems if h in probabilistic[s]}
+            if rows:
+                k = sorted({r["uncertainty"]["k"] for r in records if r["horizon"] == h and "uncertainty" in r})
+                table += (f"\n\nProbabilistic plans (the K = {', '.join(map(str, k))} best plans of each window, weighted by the "
+                          "softmax of their scores; reference = the test windows with the same first and last action; "
+                          "ModePrec, ModeRec in %, KL, NLL in nats, (release) = the PDPP/SCHEMA formula; intervals recomputed "
+                          "on each resample of test videos):\n\n" + metrics_table(rows, metrics=UNCERTAINTY_METRICS, fmt=divergence_fmt))
+            tables.append(table)
         first = records[0]["planning"]
         description = describe_evaluation(describe_protocol(CurationConfig.from_mapping(cfg.data)), first["interval"],
                                           first["metric_variants"])

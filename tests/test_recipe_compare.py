@@ -45,7 +45,7 @@ def test_smoke_comparison_writes_both_tables(smoke_run):
     assert "Visual Ordering" not in table1 and "WLTDO" not in table2
     assert "T=3 SR" in table1 and "T=3 Hamming" in table2
     assert "interval over training seeds and test videos" in text and "- Protocol: split" in text
-    assert "## Table 3: probabilistic plans" in text and "no intervals" in text
+    assert "## Table 3: probabilistic plans" in text and "recomputed on each resample of test videos" in text
     assert "wrote" in proc.stdout
     # the logger (CSV here) gets each table as a table and its bar plot; the plots are also in the run dir
     for name, labels in (("table1_planning", PLANNERS), ("table2_walkthrough", WALKERS), ("table3_uncertainty", ["ddn"])):

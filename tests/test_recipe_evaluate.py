@@ -70,6 +70,10 @@ def test_evaluate_results_describe_themselves(trained, tmp_path):
     assert evaluation["metric_variants"]["miou/batch_size"] == 32
     assert "Probabilistic plans: the K = " in proc.stdout  # DDN returns its K best plans
     assert results["uncertainty"]["k"] >= 1 and {"mode_precision", "mode_recall", "kl", "nll"} <= set(results["uncertainty"]["metrics"])
+    assert results["uncertainty"]["interval"]["method"] == "videos/recomputed" and "recomputed on each resample" in proc.stdout
+    low, high = results["uncertainty"]["intervals"]["kl"]
+    assert low <= results["uncertainty"]["metrics"]["kl"] <= high
+    assert "mIoU (cumulative, batch of 256)" in proc.stdout and evaluation["metric_variants"]["miou/cumulative_batch_size"] == 256
     row = json.loads((out / "predictions.jsonl").read_text().splitlines()[0])
     assert {"task", "video", "segments", "steps", "seconds"} <= set(row)
     assert len(row["seconds"]) == len(row["steps"]) == len(row["gt"]) and row["seconds"][0][0] <= row["seconds"][0][1]
@@ -123,6 +127,10 @@ def test_sweep_horizon_plots_each_system_and_horizon(trained):
     md = (out / "horizon_sweep.md").read_text()
     assert "T = 4" in md and "- Protocol: split" in md and "over test videos" in md
     assert results["evaluation"]["interval"]["method"] == "videos" and "split" in results["evaluation"]["protocol"]
+    # DDN returns its K best plans: its probabilistic metrics with intervals, per T
+    ddn = next(r for r in results["records"] if r["system"] == "ddn" and r["horizon"] == 4)
+    assert ddn["uncertainty"]["interval"]["method"] == "videos/recomputed"
+    assert md.count("Probabilistic plans") == 2 and "| ModePrec | ModeRec | KL | NLL |" in md and "mode_precision" in proc.stdout
 
 
 def test_training_and_evaluation_are_linked_on_the_dashboard(trained, tmp_path):

@@ -158,21 +158,38 @@ def plan_weights(scores: np.ndarray, method: str = "softmax") -> np.ndarray:
 
 
 def evaluate_uncertainty(outcome: PlanningOutcome, num_actions: int, weights: str = "softmax",
-                         prior_weight: float = 1.0) -> dict | None:
+                         prior_weight: float = 1.0, confidence: float = 0.9, n_resamples: int = 1000, seed: int = 0,
+                         interval: str = "videos", keep_resamples: bool = False) -> dict | None:
     """ModePrec, ModeRec, KL, NLL (and their variants, :mod:`ddn_rl.metrics.uncertainty`) of the
-    system's K plans per window, weighted by ``weights``; ``None`` when the system returned no K plans.
+    system's K plans per window, weighted by ``weights``, with intervals; ``None`` when the system
+    returned no K plans.
 
     Every test window is a query; its reference distribution is the ground truth of the windows with
-    the same first and last action (the releases' grouping). No intervals.
+    the same first and last action (the releases' grouping). The intervals resample test videos
+    (``interval='videos'``; ``'windows'``: windows i.i.d.) and recompute every metric on each resample,
+    the references included (:mod:`ddn_rl.metrics.uncertainty_bootstrap`): ``value ± t_{V-1} · sd``.
+    With ``keep_resamples`` the resampled values stay under ``"resamples"`` (``{metric: [R]}``, for the
+    interval over training seeds; not for results files).
     """
     if outcome.plans is None:
         return None
+    from ddn_rl.metrics.bootstrap import seed_resample_interval
     from ddn_rl.metrics.uncertainty import uncertainty_metrics
+    from ddn_rl.metrics.uncertainty_bootstrap import RESAMPLED_UNCERTAINTY_KEYS, uncertainty_resamples
 
+    groups, method = interval_groups(outcome.video, interval)
     w = plan_weights(outcome.plans_score, weights)
     metrics = uncertainty_metrics(outcome.plans, outcome.gt, num_actions=num_actions, weights=w, prior_weight=prior_weight)
-    return {
+    resamples = uncertainty_resamples(outcome.plans, outcome.gt, num_actions, units=groups, n_resamples=n_resamples,
+                                      seed=seed, weights=w, prior_weight=prior_weight)
+    record = interval_record(f"{method}/recomputed", confidence, n_resamples, groups, outcome.gt.shape[0])
+    n_units = record["num_videos"] or record["num_windows"]
+    intervals = {k: list(seed_resample_interval([metrics[k]], resamples[k][None], n_units, confidence)[1:])
+                 for k in RESAMPLED_UNCERTAINTY_KEYS}
+    out = {
         "metrics": metrics,
+        "intervals": intervals,
+        "interval": record,
         "k": int(outcome.plans.shape[1]),
         "weights": weights,
         "weights_description": PLAN_WEIGHTS[weights],
@@ -180,6 +197,10 @@ def evaluate_uncertainty(outcome: PlanningOutcome, num_actions: int, weights: st
         "groups": "windows with the same first and last ground-truth action (P3IV/PDPP/SCHEMA releases)",
         "num_windows": int(outcome.gt.shape[0]),
     }
+    if keep_resamples:
+        out["resamples"] = resamples
+        out["video"] = groups
+    return out
 
 
 def interval_groups(video, interval: str):

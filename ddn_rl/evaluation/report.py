@@ -62,6 +62,9 @@ DEFAULT_LABELS = {
     "mode_recall": "ModeRec",
     "nll": "NLL",
     "kl": "KL",
+    "nll/pdpp": "NLL (release)",
+    "kl/pdpp": "KL (release)",
+    "mode_recall/with_duplicates": "ModeRec (with duplicates)",
 }
 
 

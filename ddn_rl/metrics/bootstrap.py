@@ -21,6 +21,8 @@ windows), and intervals over training seeds that include test-sampling error.
   value and ``df`` the Welch–Satterthwaite degrees of freedom of the two parts (``S - 1`` and ``V - 1``).
   It covers both the training-seed spread and the test-sampling error; a system without seed spread
   (retrieval) gets the width of its test-sampling error, not zero.
+- :func:`seed_resample_interval` is the same interval from each seed's value and its values on shared
+  resamples (for metrics recomputed on each resample, such as the uncertainty metrics).
 - :func:`aggregate_over_seeds` summarises one number per training seed as its mean and a Student-t
   interval ``mean ± t_{(1+c)/2, n-1} · s / √n`` (``method="t"``: seed spread only, no test-sampling
   error), or the percentile interval over seeds (``"percentile"``).
@@ -54,6 +56,7 @@ __all__ = [
     "bootstrap_interval",
     "bootstrap_metrics",
     "seed_video_interval",
+    "seed_resample_interval",
     "aggregate_over_seeds",
     "student_t_quantile",
     "group_index",
@@ -66,6 +69,12 @@ INTERVAL_METHODS = {
     "seeds+videos": "t-interval over training seeds with the test-sampling error added "
                     "(mean ± t_df √(s²_seed/S + bootstrap variance over videos), Welch–Satterthwaite df)",
     "seeds": "Student-t interval over training seeds only (no test-sampling error)",
+    "videos/recomputed": "bootstrap over test videos with the metric recomputed on each resample (references "
+                         "included): value ± t_{V-1} · sd over the resamples",
+    "windows/recomputed": "bootstrap over test windows (i.i.d.) with the metric recomputed on each resample: "
+                          "value ± t_{N-1} · sd over the resamples",
+    "seeds+videos/recomputed": "t-interval over training seeds with the test-sampling error added (mean ± t_df "
+                               "√(s²_seed/S + variance over video resamples of the seed-averaged recomputed metric))",
 }
 
 # at most this many resampled values are held in memory at once
@@ -386,14 +395,43 @@ def seed_video_interval(
     boot = np.empty(r)
     for start, idx in res.chunks(r, seed):
         boot[start : start + len(idx)] = res.means(pooled, idx)[0]
-    v_video = float(boot.var(ddof=1)) if r > 1 else 0.0
-    seed_means = x.mean(axis=1)
-    mean = float(seed_means.mean())
-    a = float(seed_means.var(ddof=1)) / S if S > 1 else 0.0
+    return seed_resample_interval(x.mean(axis=1), boot[None], res.units, confidence=c)
+
+
+def seed_resample_interval(
+    per_seed_values: Any, per_seed_resamples: Any, n_units: int, confidence: float = 0.9
+) -> tuple[float, float, float]:
+    """``(mean, low, high)`` from each seed's value and its values on shared bootstrap resamples.
+
+    ``per_seed_values [S]``: the metric of each training seed on the test split; ``per_seed_resamples
+    [S, R]`` (or ``[1, R]``): its values on R resamples of the split's ``n_units`` videos, the same
+    resamples for every seed (column r = resample r). The interval is :func:`seed_video_interval`'s
+    ``mean ± t_df · √(s²/S + v)``, with ``v`` the variance over resamples of the seed-averaged values.
+    For one seed it is ``value ± t_{V-1} · sd`` of the resamples. It takes resampled values directly,
+    so it serves metrics that are recomputed on each resample rather than averaged over windows (the
+    uncertainty metrics, :mod:`ddn_rl.metrics.uncertainty_bootstrap`).
+
+    Examples:
+        >>> mean, low, high = seed_resample_interval([0.5], [[0.4, 0.5, 0.6]], n_units=3)
+        >>> mean, round(high - mean, 4)  # t_{0.95, 2} · sd = 2.92 · 0.1
+        (0.5, 0.292)
+    """
+    c = _check_confidence(confidence)
+    values = np.asarray(per_seed_values, dtype=np.float64).reshape(-1)
+    boot = np.asarray(per_seed_resamples, dtype=np.float64)
+    if values.size == 0 or boot.ndim != 2 or boot.shape[0] not in (1, values.size) or boot.shape[1] == 0:
+        raise ValueError(f"per_seed_resamples must be [S, R] for S = {values.size} seeds, got shape {boot.shape}")
+    if not (np.isfinite(values).all() and np.isfinite(boot).all()):
+        raise ValueError("per_seed_values / per_seed_resamples contain NaN or infinite values")
+    S = values.size
+    pooled = boot.mean(axis=0)
+    v_video = float(pooled.var(ddof=1)) if pooled.size > 1 else 0.0
+    mean = float(values.mean())
+    a = float(values.var(ddof=1)) / S if S > 1 else 0.0
     var = a + v_video
     if var <= 0.0:
         return mean, mean, mean
-    df_video = max(res.units - 1, 1)
+    df_video = max(int(n_units) - 1, 1)
     terms = (a * a / (S - 1) if S > 1 else 0.0) + v_video * v_video / df_video
     df = var * var / terms
     half = student_t_quantile((1 + c) / 2, df) * math.sqrt(var)
