@@ -83,12 +83,12 @@ def per_window_values(samples, gt) -> dict:
             "nll/pdpp": negative_log_likelihood(samples, gt, A, variant="pdpp", per_sample=True)}
 
 
-def coverage(videos: int, datasets: int, resamples: int, truth_sets: int, seed: int = 7) -> dict:
+def coverage(videos: int, datasets: int, resamples: int, truth_sets: int, seed: int = 7, population: int = 123) -> dict:
     from ddn_rl.metrics.bootstrap import bootstrap_interval, student_t_quantile
     from ddn_rl.metrics.uncertainty import uncertainty_metrics
     from ddn_rl.metrics.uncertainty_bootstrap import uncertainty_resamples
 
-    pop = make_population()
+    pop = make_population(population)
     rng = np.random.default_rng(seed)
     draws = [uncertainty_metrics(*simulate(pop, rng, videos)[:2], num_actions=A) for _ in range(truth_sets)]
     truth = {k: float(np.mean([d[k] for d in draws])) for k in KEYS}
@@ -111,7 +111,7 @@ def coverage(videos: int, datasets: int, resamples: int, truth_sets: int, seed: 
             for m, (low, high) in intervals.items():
                 hits[m][k] += low <= truth[k] <= high
                 widths[m][k].append(high - low)
-    return {"videos": videos, "datasets": datasets, "resamples": resamples, "truth_sets": truth_sets,
+    return {"population": population, "videos": videos, "datasets": datasets, "resamples": resamples, "truth_sets": truth_sets,
             "truth": truth, "sd_over_splits": spread,
             "coverage": {m: {k: hits[m][k] / datasets for k in KEYS} for m in methods},
             "median_width": {m: {k: float(np.median(widths[m][k])) for k in KEYS} for m in methods}}
@@ -125,10 +125,11 @@ def main(argv=None) -> dict:
     parser.add_argument("--datasets", type=int, default=300)
     parser.add_argument("--resamples", type=int, default=400)
     parser.add_argument("--truth-sets", type=int, default=2000)
+    parser.add_argument("--populations", type=int, nargs="+", default=[123], help="seeds of the simulated task populations")
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "uncertainty_interval_coverage.json"))
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
-    runs = [coverage(v, args.datasets, args.resamples, args.truth_sets) for v in args.videos]
+    runs = [coverage(v, args.datasets, args.resamples, args.truth_sets, population=p) for p in args.populations for v in args.videos]
     result = {"nominal": 0.9, "simulation": {"actions": A, "plans_per_window": K, "horizon": T, "tasks": TASKS,
                                              "contexts_per_task": CONTEXTS}, "runs": runs, "seconds": time.perf_counter() - t0}
     atomic_write_json(Path(args.out), result)

@@ -170,6 +170,8 @@ def check_options(cfg: DictConfig) -> None:
         raise ValueError(f"confidence: must be a number in (0, 1), got {cfg.confidence!r}")
     if not 0.0 < float(cfg.confidence) < 1.0:
         raise ValueError(f"confidence: must be in (0, 1), got {cfg.confidence}")
+    if cfg.get("plan_weights", "auto") not in ("auto", "softmax", "uniform"):
+        raise ValueError(f"plan_weights: {cfg.plan_weights!r} is not one of ['auto', 'softmax', 'uniform']")
 
 
 def load_for_evaluation(cfg: DictConfig, device):
@@ -313,7 +315,7 @@ def run(cfg: DictConfig) -> Path:
                                         n_resamples=int(cfg.bootstrap_resamples), device=device, interval=interval)
         finally:
             shown.close()
-    uncertainty = evaluate_uncertainty(outcome, data.num_actions, weights=cfg.get("plan_weights", "softmax"),
+    uncertainty = evaluate_uncertainty(outcome, data.num_actions, weights=cfg.get("plan_weights", "auto"),
                                        confidence=float(cfg.confidence), n_resamples=int(cfg.bootstrap_resamples),
                                        seed=int(cfg.seed), interval=interval)
     description = describe_evaluation(describe_protocol(data.curation_config), planning["interval"], planning["metric_variants"])

@@ -84,7 +84,11 @@ def test_smoke_results_json_has_every_run_and_number(smoke_run):
     assert results["evaluation"]["protocol"]["split"].startswith("pdpp")
     assert "per_window" not in runs["ddn"]["planning"] and runs["ddn"]["planning"]["interval"]["method"] == "videos"
     assert {"mode_precision", "mode_recall", "kl", "nll"} <= set(runs["ddn"]["uncertainty"]["metrics"])
-    assert "ddn" in results["tables"]["uncertainty"]["3"] and "retrieval" not in results["tables"]["uncertainty"]["3"]
+    table3 = results["tables"]["uncertainty"]["3"]
+    assert {"ddn", "retrieval", "random"} <= set(table3) and "wltdo" not in table3  # systems with K plans only
+    assert runs["retrieval"]["uncertainty"]["weights"] == "system"  # its K nearest windows' plans, 1/K each
+    mean, low, high = table3["ddn"]["kl"]
+    assert low <= mean <= high and runs["ddn"]["uncertainty"]["interval"]["method"] == "videos/recomputed"
     assert results["data"]["3"]["feature_source"] == "standin"
     assert results["model_configs"]["wltdo"]["latent_dim"] == 16  # the smoke overrides, read once at the start
     assert set(results["model_configs"]) == set(PLANNERS) | set(WALKERS)

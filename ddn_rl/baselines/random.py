@@ -1,7 +1,10 @@
 """The Random baseline: every action uniform over the vocabulary, every walkthrough order uniform.
 
 Both draw from a ``torch.Generator`` seeded with ``model.seed``, so a run is reproducible: the same seed
-and the same sequence of calls give the same plans.
+and the same sequence of calls give the same plans. ``plans`` holds ``model.num_plans`` uniform plans
+per window (the first is ``plan``; the others come from a second generator, so ``plan`` is the same
+whatever K), each weighted 1/K (``plans_weight``): the uniform plan distribution of the probabilistic
+metrics.
 
 Examples:
     >>> import torch
@@ -20,7 +23,7 @@ from __future__ import annotations
 
 import torch
 
-from ddn_rl.baselines.common import check_clips, planning_horizon, resolve_config
+from ddn_rl.baselines.common import check_clips, planning_horizon, require_positive, resolve_config
 from ddn_rl.systems.base import PlanningSystem, register_system
 
 __all__ = ["RandomSystem"]
@@ -32,23 +35,38 @@ class RandomSystem(PlanningSystem):
 
     trainable = False
     supports_walkthrough = True
-    DEFAULTS = {"seed": 0}
+    DEFAULTS = {"seed": 0, "num_plans": 20}
+    #: offset of the second generator's seed (the K - 1 extra plans)
+    EXTRA_SEED = 1_000_003
 
     def __init__(self, obs_dim: int, num_actions: int, horizon: int, config=None):
         super().__init__(obs_dim, num_actions, horizon, config)
         self.cfg = resolve_config(self.system_name, self.config, self.DEFAULTS)
         self.config = dict(self.cfg)  # resolved: what a checkpoint stores to rebuild it
+        require_positive(self.cfg, "num_plans")
+        if int(self.cfg["num_plans"]) != self.cfg["num_plans"]:
+            raise ValueError(f"model.num_plans: must be an integer, got {self.cfg['num_plans']!r}")
         self.generator = torch.Generator().manual_seed(self.cfg["seed"])
+        self.extra_generator = torch.Generator().manual_seed(self.cfg["seed"] + self.EXTRA_SEED)
 
     def reset(self) -> None:
-        """Restart the random stream from ``model.seed``."""
+        """Restart the random streams from ``model.seed``."""
         self.generator.manual_seed(self.cfg["seed"])
+        self.extra_generator.manual_seed(self.cfg["seed"] + self.EXTRA_SEED)
 
     def plan(self, td):
         self.check_inputs(td)
         horizon = planning_horizon(self, td)
-        plan = torch.randint(0, self.num_actions, (td.shape[0], horizon), generator=self.generator)
-        td.set("plan", plan.to(td.device) if td.device is not None else plan)
+        b, k = td.shape[0], int(self.cfg["num_plans"])
+        plan = torch.randint(0, self.num_actions, (b, horizon), generator=self.generator)
+        extra = torch.randint(0, self.num_actions, (b, k - 1, horizon), generator=self.extra_generator)
+        plans = torch.cat([plan[:, None], extra], dim=1)
+        device = td.device
+        move = (lambda x: x.to(device)) if device is not None else (lambda x: x)  # noqa: E731
+        td.set("plan", move(plan))
+        td.set("plans", move(plans))
+        td.set("plans_score", move(torch.zeros(b, k)))
+        td.set("plans_weight", move(torch.full((b, k), 1.0 / k)))
         return td
 
     def order(self, clips: torch.Tensor) -> torch.Tensor:

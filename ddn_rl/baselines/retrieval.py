@@ -10,7 +10,9 @@ feature block dominates by scale), in the same observation space every model see
   first-indexed window. A shorter horizon ``h`` (``td["horizon"]``, closed-loop replanning) is planned
   from the last ``h`` steps of the training windows: the key of a window is then the clip before those
   steps and its goal, and the plan is its last ``h`` actions (needs ``walkthrough_index``). Distances are computed as one matrix per chunk of ``model.chunk_size`` index
-  rows, so memory stays ``O(B · chunk_size)``.
+  rows, so memory stays ``O(B · chunk_size)``. The plans of the ``model.num_plans`` nearest windows
+  (nearest first) are ``plans`` [B, K, h], with ``plans_score`` minus their distances and
+  ``plans_weight`` 1/K each: the K-nearest-neighbour plan distribution of the probabilistic metrics.
 - ``order``: the nearest training window by its first and last clip (the walkthrough's fixed ends);
   the query's middle clips are then put in the order of the neighbour's middle clips they resemble
   most: the assignment of query clips to the neighbour's positions with the smallest total squared
@@ -57,40 +59,55 @@ __all__ = ["RetrievalSystem", "nearest_neighbours", "best_assignment"]
 log = logging.getLogger(__name__)
 
 
-def nearest_neighbours(query: torch.Tensor, keys: torch.Tensor, distance: str = "l2", chunk_size: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
+def nearest_neighbours(
+    query: torch.Tensor, keys: torch.Tensor, distance: str = "l2", chunk_size: int = 4096, k: int | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Index and distance of each query row's nearest key row: ``query [B, K]``, ``keys [W, K]`` -> ``[B]``, ``[B]``.
 
     ``l2`` is the squared Euclidean distance, ``cosine`` is ``1 - cos``. Keys are processed in chunks of
-    ``chunk_size`` rows; ties resolve to the smallest index.
+    ``chunk_size`` rows; ties resolve to the smallest index. With ``k``: the ``k`` nearest rows, nearest
+    first (``[B, k]`` each; ``k`` is capped at the number of keys).
 
     Examples:
         >>> keys = torch.tensor([[0.0, 0.0], [1.0, 1.0], [1.0, 1.0]])
         >>> idx, d = nearest_neighbours(torch.tensor([[0.9, 1.2], [0.1, 0.0]]), keys, chunk_size=2)
         >>> idx.tolist(), [round(v, 2) for v in d.tolist()]
         ([1, 0], [0.05, 0.01])
+        >>> nearest_neighbours(torch.tensor([[0.9, 1.2], [0.1, 0.0]]), keys, chunk_size=2, k=2)[0].tolist()
+        [[1, 2], [0, 1]]
     """
     if query.shape[-1] != keys.shape[-1]:
         raise ValueError(f"query width {query.shape[-1]} != key width {keys.shape[-1]}")
     if keys.shape[0] == 0:
         raise ValueError("the retrieval index is empty: call fit() on a non-empty training set")
+    if k is not None and (int(k) != k or k < 1):
+        raise ValueError(f"nearest_neighbours: k must be a positive integer, got {k!r}")
     query = query.to(torch.float32)
     if distance == "cosine":
         query = torch.nn.functional.normalize(query, dim=-1)
     else:
         q_sq = query.pow(2).sum(-1, keepdim=True)
-    best_d = torch.full((query.shape[0],), math.inf, device=query.device)
-    best_i = torch.zeros(query.shape[0], dtype=torch.long, device=query.device)
+    width = 1 if k is None else min(int(k), keys.shape[0])
+    best_d = torch.full((query.shape[0], width), math.inf, device=query.device)
+    best_i = torch.zeros(query.shape[0], width, dtype=torch.long, device=query.device)
     for start in range(0, keys.shape[0], chunk_size):
         chunk = keys[start : start + chunk_size].to(device=query.device, dtype=torch.float32)
         if distance == "cosine":
             d = 1.0 - query @ torch.nn.functional.normalize(chunk, dim=-1).T
         else:
             d = (q_sq + chunk.pow(2).sum(-1)[None] - 2.0 * query @ chunk.T).clamp_min(0.0)
-        d_min, i_min = d.min(dim=1)  # first minimum within the chunk
-        better = d_min < best_d  # strict: earlier chunks win ties
-        best_d = torch.where(better, d_min, best_d)
-        best_i = torch.where(better, i_min + start, best_i)
-    return best_i, best_d
+        if k is None:
+            d_min, i_min = d.min(dim=1)  # first minimum within the chunk
+            better = d_min < best_d[:, 0]  # strict: earlier chunks win ties
+            best_d[:, 0] = torch.where(better, d_min, best_d[:, 0])
+            best_i[:, 0] = torch.where(better, i_min + start, best_i[:, 0])
+            continue
+        # the running k best (earlier indices) before this chunk's: a stable sort keeps ties in index order
+        cand_d = torch.cat([best_d, d], dim=1)
+        cand_i = torch.cat([best_i, torch.arange(start, start + chunk.shape[0], device=query.device).expand(d.shape[0], -1)], dim=1)
+        order = torch.sort(cand_d, dim=1, stable=True).indices[:, :width]
+        best_d, best_i = cand_d.gather(1, order), cand_i.gather(1, order)
+    return (best_i[:, 0], best_d[:, 0]) if k is None else (best_i, best_d)
 
 
 def best_assignment(cost: torch.Tensor, max_exact: int = 6) -> torch.Tensor:
@@ -135,6 +152,7 @@ class RetrievalSystem(PlanningSystem):
         "index_dtype": "float32",  # float32 | float16 (halves the index memory)
         "walkthrough_index": True,  # also store the clips of each window (needed by order())
         "max_exact_clips": 6,  # exact clip assignment up to this many middle clips, greedy beyond
+        "num_plans": 20,  # K: the plans of the K nearest windows (plans, weights 1/K) for the probabilistic metrics
     }
 
     def __init__(self, obs_dim: int, num_actions: int, horizon: int, config=None):
@@ -143,7 +161,7 @@ class RetrievalSystem(PlanningSystem):
         self.config = dict(self.cfg)  # resolved: what a checkpoint stores to rebuild it
         require_choice(self.cfg, "distance", {"l2", "cosine"})
         require_choice(self.cfg, "index_dtype", {"float32", "float16"})
-        require_positive(self.cfg, "chunk_size", "max_exact_clips")
+        require_positive(self.cfg, "chunk_size", "max_exact_clips", "num_plans")
         self.standardizer = FeatureStandardizer(obs_dim)
         dtype = getattr(torch, self.cfg["index_dtype"])
         # the index: sized by fit(); _load_from_state_dict resizes them before a checkpoint is loaded
@@ -225,10 +243,15 @@ class RetrievalSystem(PlanningSystem):
         if self.num_indexed == 0:
             raise RuntimeError("retrieval: the index is empty; call fit(train_dataset) first")
         query = torch.cat([self._standardize(td["observation"].float()), self._standardize(td["goal_observation"].float())], -1)
-        idx, dist = nearest_neighbours(query, self._suffix_keys(horizon), self.cfg["distance"], self.cfg["chunk_size"])
-        td.set("plan", self.index_actions[idx, self.horizon - horizon :].to(query.device))
-        td.set("plan_score", -dist)
-        td.set("retrieved_index", idx)
+        k = self.cfg["num_plans"]
+        idx, dist = nearest_neighbours(query, self._suffix_keys(horizon), self.cfg["distance"], self.cfg["chunk_size"], k=k)
+        plans = self.index_actions[idx, self.horizon - horizon :].to(query.device)  # [B, K, h], nearest first
+        td.set("plan", plans[:, 0])
+        td.set("plan_score", -dist[:, 0])
+        td.set("retrieved_index", idx[:, 0])
+        td.set("plans", plans)
+        td.set("plans_score", -dist)
+        td.set("plans_weight", torch.full(dist.shape, 1.0 / dist.shape[1], device=dist.device))  # the K neighbours' plans, equally
         return td
 
     @torch.no_grad()

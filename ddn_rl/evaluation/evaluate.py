@@ -58,6 +58,7 @@ class PlanningOutcome:
     video: np.ndarray | None = None  # [N] the window's video (its ``episode``: index in the release); None if absent
     plans: np.ndarray | None = None  # [N, K, T] the system's K best plans, where it returns them (``plans``)
     plans_score: np.ndarray | None = None  # [N, K] their scores (higher is better)
+    plans_weight: np.ndarray | None = None  # [N, K] the system's own weights of its K plans, where it gives them
 
 
 @contextlib.contextmanager
@@ -93,7 +94,7 @@ def collect_plans(system, dataset, batch_size: int = 1024, device=None, extra_ke
     called with each window batch just before it is planned, in eval mode and without gradients (the
     validation adds up the loss there).
     """
-    windows, tasks, gts, preds, videos, top, top_score = [], [], [], [], [], [], []
+    windows, tasks, gts, preds, videos, top, top_score, top_weight = [], [], [], [], [], [], [], []
     with _evaluating(system):
         for batch in _windows(dataset, batch_size, shard):
             if on_batch is not None:
@@ -106,6 +107,8 @@ def collect_plans(system, dataset, batch_size: int = 1024, device=None, extra_ke
             if "plans" in planned.keys() and "plans_score" in planned.keys():
                 top.append(planned["plans"].to("cpu").long())
                 top_score.append(planned["plans_score"].to("cpu").double())
+                if "plans_weight" in planned.keys():
+                    top_weight.append(planned["plans_weight"].to("cpu").double())
             if plan.shape != batch["action"].shape:
                 raise RuntimeError(
                     f"{type(system).__name__}.plan returned plans of shape {tuple(plan.shape)}, expected {tuple(batch['action'].shape)}"
@@ -121,16 +124,19 @@ def collect_plans(system, dataset, batch_size: int = 1024, device=None, extra_ke
         empty = np.zeros((0, 0), dtype=np.int64)
         return PlanningOutcome(window=None, task=None, gt=empty, pred=empty)
     cat = lambda xs: torch.cat(xs).numpy()  # noqa: E731
-    plans = plans_score = None
+    plans = plans_score = plans_weight = None
     if len(top) == len(preds) and len({t.shape[1] for t in top}) == 1:
         plans, plans_score = cat(top), cat(top_score)
+        plans_weight = cat(top_weight) if len(top_weight) == len(preds) else None
     return PlanningOutcome(window=_first_step(windows, len(preds)), task=_first_step(tasks, len(preds)),
                            gt=cat(gts), pred=cat(preds), video=_first_step(videos, len(preds)),
-                           plans=plans, plans_score=plans_score)
+                           plans=plans, plans_score=plans_score, plans_weight=plans_weight)
 
 
 #: How a system's K plan scores become the weights of its plan distribution.
 PLAN_WEIGHTS = {
+    "auto": "the system's own weights of its K plans where it gives them (plans_weight: 1/K for retrieval's K nearest "
+            "windows and random's K uniform plans), else the softmax of their scores",
     "softmax": "softmax of the K plan scores (the scores as log-weights: for score=likelihood, the "
                "likelihoods renormalised over the K plans); -inf scores weigh 0",
     "uniform": "1/K for each of the K plans",
@@ -144,8 +150,8 @@ def plan_weights(scores: np.ndarray, method: str = "softmax") -> np.ndarray:
         >>> plan_weights(np.array([[0.0, np.log(3.0)], [1.0, -np.inf]])).round(3).tolist()
         [[0.25, 0.75], [1.0, 0.0]]
     """
-    if method not in PLAN_WEIGHTS:
-        raise ValueError(f"plan_weights: {method!r} is not one of {', '.join(map(repr, PLAN_WEIGHTS))}")
+    if method not in PLAN_WEIGHTS or method == "auto":
+        raise ValueError(f"plan_weights: {method!r} is not one of 'softmax', 'uniform'")
     s = np.asarray(scores, dtype=np.float64)
     if method == "uniform":
         return np.full(s.shape, 1.0 / s.shape[1])
@@ -157,12 +163,15 @@ def plan_weights(scores: np.ndarray, method: str = "softmax") -> np.ndarray:
     return np.where(total > 0, w / np.where(total > 0, total, 1.0), 1.0 / s.shape[1])
 
 
-def evaluate_uncertainty(outcome: PlanningOutcome, num_actions: int, weights: str = "softmax",
+def evaluate_uncertainty(outcome: PlanningOutcome, num_actions: int, weights: str = "auto",
                          prior_weight: float = 1.0, confidence: float = 0.9, n_resamples: int = 1000, seed: int = 0,
                          interval: str = "videos", keep_resamples: bool = False) -> dict | None:
     """ModePrec, ModeRec, KL, NLL (and their variants, :mod:`ddn_rl.metrics.uncertainty`) of the
     system's K plans per window, weighted by ``weights``, with intervals; ``None`` when the system
     returned no K plans.
+
+    ``weights`` (:data:`PLAN_WEIGHTS`): ``"auto"`` takes the system's ``plans_weight`` where it returned
+    them and the softmax of ``plans_score`` otherwise; ``"softmax"`` or ``"uniform"`` force one rule.
 
     Every test window is a query; its reference distribution is the ground truth of the windows with
     the same first and last action (the releases' grouping). The intervals resample test videos
@@ -177,8 +186,12 @@ def evaluate_uncertainty(outcome: PlanningOutcome, num_actions: int, weights: st
     from ddn_rl.metrics.uncertainty import uncertainty_metrics
     from ddn_rl.metrics.uncertainty_bootstrap import RESAMPLED_UNCERTAINTY_KEYS, uncertainty_resamples
 
+    if weights not in PLAN_WEIGHTS:
+        raise ValueError(f"plan_weights: {weights!r} is not one of {', '.join(map(repr, PLAN_WEIGHTS))}")
     groups, method = interval_groups(outcome.video, interval)
-    w = plan_weights(outcome.plans_score, weights)
+    own = weights == "auto" and outcome.plans_weight is not None
+    used = "system" if own else ("softmax" if weights == "auto" else weights)
+    w = outcome.plans_weight if own else plan_weights(outcome.plans_score, used)
     metrics = uncertainty_metrics(outcome.plans, outcome.gt, num_actions=num_actions, weights=w, prior_weight=prior_weight)
     resamples = uncertainty_resamples(outcome.plans, outcome.gt, num_actions, units=groups, n_resamples=n_resamples,
                                       seed=seed, weights=w, prior_weight=prior_weight)
@@ -191,8 +204,8 @@ def evaluate_uncertainty(outcome: PlanningOutcome, num_actions: int, weights: st
         "intervals": intervals,
         "interval": record,
         "k": int(outcome.plans.shape[1]),
-        "weights": weights,
-        "weights_description": PLAN_WEIGHTS[weights],
+        "weights": used,
+        "weights_description": "the system's own weights (plans_weight)" if own else PLAN_WEIGHTS[used],
         "prior_weight": prior_weight,
         "groups": "windows with the same first and last ground-truth action (P3IV/PDPP/SCHEMA releases)",
         "num_windows": int(outcome.gt.shape[0]),

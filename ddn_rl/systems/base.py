@@ -7,7 +7,10 @@ the comparison recipe only talk to this interface:
   other entries are logged as diagnostics. ``batch`` is a ``[B, T]`` window batch (docs/architecture.md).
 - ``fit(dataset)``: non-gradient fitting before or instead of training (e.g. the retrieval index).
 - ``plan(td)``: ``td`` has batch ``[B]`` with ``observation`` and ``goal_observation`` ``[B, D]``;
-  writes ``plan`` ``[B, T]`` (int64), and where available ``plan_states``, ``plan_score``, ``plans``.
+  writes ``plan`` ``[B, T]`` (int64), and where available ``plan_states``, ``plan_score``, and K plans
+  for the probabilistic metrics: ``plans [B, K, T]`` with ``plans_score [B, K]`` (higher is better) and
+  optionally ``plans_weight [B, K]`` (the system's own distribution over them; without it the
+  evaluation weighs them by the softmax of the scores).
 - ``order(clips)``: walkthrough planning, ``clips [B, N, D] -> permutation [B, N]`` with the first and
   last clip fixed.
 
