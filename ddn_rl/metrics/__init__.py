@@ -1,5 +1,6 @@
 """Model-free metrics: planning (SR, mAcc, mIoU and their named variants), walkthrough ordering,
-uncertainty over sampled plans, and bootstrap / over-seed intervals.
+uncertainty over sampled plans, and bootstrap / over-seed intervals (for the uncertainty metrics,
+recomputed on each resample of videos).
 
 Every metric takes predictions and ground truth (integer torch tensors, numpy arrays or lists) and
 nothing from a model. See ``docs/metrics.md`` for each definition and who uses which variant.
@@ -10,7 +11,13 @@ Examples:
     0.5
 """
 
-from ddn_rl.metrics.bootstrap import aggregate_over_seeds, bootstrap_interval, bootstrap_metrics
+from ddn_rl.metrics.bootstrap import (
+    aggregate_over_seeds,
+    bootstrap_interval,
+    bootstrap_metrics,
+    seed_resample_interval,
+    seed_video_interval,
+)
 from ddn_rl.metrics.planning import (
     PER_SAMPLE_METRIC_KEYS,
     PLANNING_METRIC_KEYS,
@@ -32,6 +39,7 @@ from ddn_rl.metrics.uncertainty import (
     negative_log_likelihood,
     uncertainty_metrics,
 )
+from ddn_rl.metrics.uncertainty_bootstrap import uncertainty_intervals, uncertainty_resamples
 from ddn_rl.metrics.walkthrough import hamming_distance, pairwise_accuracy, walkthrough_metrics
 
 __all__ = [
@@ -58,4 +66,8 @@ __all__ = [
     "bootstrap_interval",
     "bootstrap_metrics",
     "aggregate_over_seeds",
+    "seed_video_interval",
+    "seed_resample_interval",
+    "uncertainty_resamples",
+    "uncertainty_intervals",
 ]

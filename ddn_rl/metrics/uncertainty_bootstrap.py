@@ -44,6 +44,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from ddn_rl.metrics.bootstrap import _check_resamples, _resample_indices, group_index, seed_resample_interval
 from ddn_rl.metrics.uncertainty import _prepare, uncertainty_metrics
 
 __all__ = ["RESAMPLED_UNCERTAINTY_KEYS", "uncertainty_resamples", "uncertainty_intervals"]
@@ -197,8 +198,6 @@ class _Structure:
 
 
 def _unit_codes(units: Any, n: int) -> tuple[np.ndarray, int]:
-    from ddn_rl.metrics.bootstrap import group_index
-
     if units is None:
         return np.arange(n), n
     return group_index(units, n)
@@ -239,8 +238,6 @@ def uncertainty_resamples(
         if c.ndim != 2 or c.shape[1] != structure.n_units or (c < 0).any():
             raise ValueError(f"counts must be [R, {structure.n_units}] non-negative unit counts, got shape {c.shape}")
         return structure.means(np.ascontiguousarray(c.T))
-    from ddn_rl.metrics.bootstrap import _check_resamples, _resample_indices
-
     r = _check_resamples(n_resamples)
     v = structure.n_units
     out = {key: np.empty(r) for key in RESAMPLED_UNCERTAINTY_KEYS}
@@ -282,8 +279,6 @@ def uncertainty_intervals(
         >>> value, low < value < high
         (0.75, True)
     """
-    from ddn_rl.metrics.bootstrap import seed_resample_interval
-
     unknown = [m for m in metrics if m not in RESAMPLED_UNCERTAINTY_KEYS]
     if unknown:
         raise KeyError(f"unknown uncertainty metrics {unknown}; known: {RESAMPLED_UNCERTAINTY_KEYS}")
