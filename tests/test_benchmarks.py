@@ -40,3 +40,14 @@ def test_train_benchmark_smoke(tmp_path):
     run("train.py", "--steps", "2", "--repeats", "1", "--batch-size", "16", "--obs-dim", "32", "--out", str(out), tmp_path=tmp_path)
     result = json.loads(out.read_text())
     assert result["ratio_library_over_plain"] > 0 and result["batch_size"] == 16
+
+
+def test_metrics_speed_and_uncertainty_coverage_smoke(tmp_path):
+    out = tmp_path / "speed.json"
+    run("metrics_speed.py", "--quick", "--out", str(out), tmp_path=tmp_path)
+    assert set(json.loads(out.read_text())["seconds"]) >= {"uncertainty_resamples", "planning_metrics"}
+    cov = tmp_path / "cov.json"
+    run("uncertainty_interval_coverage.py", "--datasets", "3", "--resamples", "20", "--truth-sets", "5", "--out", str(cov),
+        tmp_path=tmp_path)
+    result = json.loads(cov.read_text())
+    assert set(result["runs"][0]["coverage"]) == {"per_window", "percentile", "t_sd"}
