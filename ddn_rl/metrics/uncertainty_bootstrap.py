@@ -4,8 +4,8 @@ resample of test videos.
 A window's uncertainty metrics depend on the other test windows: its reference distribution is the
 ground truth of every window of its query group (:mod:`ddn_rl.metrics.uncertainty`). Resampling its
 per-window values, as the planning metrics' bootstrap does, holds the references fixed and leaves out
-their share of the error (on simulated data with per-video effects the 90 % interval of ModeRec then
-covered about 80 %; ``docs/metrics.md``). Here a resample of videos gives each window a multiplicity
+their share of the error (on one of four simulated populations with per-video effects its 90 % interval
+of ModeRec covered 73 %; ``docs/metrics.md``). Here a resample of videos gives each window a multiplicity
 ``c_i`` (how often its video was drawn), and every metric is what it would be on the resampled test
 set, with each drawn video's windows repeated: the reference of a group is the ``c``-weighted ground
 truth of its windows, and the metric is the ``c``-weighted mean over windows.
