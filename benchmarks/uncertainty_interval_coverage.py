@@ -83,7 +83,8 @@ def per_window_values(samples, gt) -> dict:
             "nll/pdpp": negative_log_likelihood(samples, gt, A, variant="pdpp", per_sample=True)}
 
 
-def coverage(videos: int, datasets: int, resamples: int, truth_sets: int, seed: int = 7, population: int = 123) -> dict:
+def coverage(videos: int, datasets: int, resamples: int, truth_sets: int, seed: int = 7, population: int = 123,
+             methods=("per_window", "percentile", "t_sd")) -> dict:
     from ddn_rl.metrics.bootstrap import bootstrap_interval, student_t_quantile
     from ddn_rl.metrics.uncertainty import uncertainty_metrics
     from ddn_rl.metrics.uncertainty_bootstrap import uncertainty_resamples
@@ -93,22 +94,23 @@ def coverage(videos: int, datasets: int, resamples: int, truth_sets: int, seed: 
     draws = [uncertainty_metrics(*simulate(pop, rng, videos)[:2], num_actions=A) for _ in range(truth_sets)]
     truth = {k: float(np.mean([d[k] for d in draws])) for k in KEYS}
     spread = {k: float(np.std([d[k] for d in draws], ddof=1)) for k in KEYS}
-    methods = ("per_window", "percentile", "t_sd")
     hits = {m: {k: 0 for k in KEYS} for m in methods}
     widths = {m: {k: [] for k in KEYS} for m in methods}
     t = student_t_quantile(0.95, videos - 1)
     for d in range(datasets):
         samples, gt, video = simulate(pop, rng, videos)
-        values = per_window_values(samples, gt)
+        values = per_window_values(samples, gt) if "per_window" in methods else None
+        point = uncertainty_metrics(samples, gt, num_actions=A)
         boot = uncertainty_resamples(samples, gt, A, units=video, n_resamples=resamples, seed=d)
         for k in KEYS:
-            value = float(values[k].mean())
+            value = point[k]
             intervals = {
-                "per_window": bootstrap_interval(values[k], n_resamples=resamples, seed=d, groups=video),
-                "percentile": tuple(np.quantile(boot[k], [0.05, 0.95])),
-                "t_sd": (value - t * boot[k].std(ddof=1), value + t * boot[k].std(ddof=1)),
+                "per_window": lambda: bootstrap_interval(values[k], n_resamples=resamples, seed=d, groups=video),
+                "percentile": lambda: tuple(np.quantile(boot[k], [0.05, 0.95])),
+                "t_sd": lambda: (value - t * boot[k].std(ddof=1), value + t * boot[k].std(ddof=1)),
             }
-            for m, (low, high) in intervals.items():
+            for m in methods:
+                low, high = intervals[m]()
                 hits[m][k] += low <= truth[k] <= high
                 widths[m][k].append(high - low)
     return {"population": population, "videos": videos, "datasets": datasets, "resamples": resamples, "truth_sets": truth_sets,

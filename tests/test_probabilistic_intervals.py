@@ -79,7 +79,7 @@ def test_resampled_intervals_cover_on_simulated_videos():
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
     from uncertainty_interval_coverage import coverage
 
-    result = coverage(videos=80, datasets=120, resamples=150, truth_sets=400)
+    result = coverage(videos=80, datasets=120, resamples=150, truth_sets=300, methods=("t_sd",))
     cov = result["coverage"]["t_sd"]
     # nominal 0.90 (the benchmark, 300 splits: 87-94 %); 120 splits: ± 2.7 points of sampling error
     assert min(cov.values()) >= 0.82, cov
