@@ -440,11 +440,12 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
                 "## Table 2: walkthrough planning (test split)" if md2 else "",
                 md2,
                 "## Table 3: probabilistic plans (test split)" if md3 else "",
-                (f"The K = {', '.join(map(str, k_plans))} best plans of each window's planner, weighted by the softmax of their "
-                 "scores (the diffusion planner's K samples have equal scores: each weighs 1/K); reference = the ground "
-                 "truth of the windows with the same first and last action (the releases' grouping); ModePrec, ModeRec in "
-                 "%, KL and NLL in nats over whole plans, (release) = the PDPP/SCHEMA formula (docs/metrics.md). Cells: "
-                 "mean over seeds [" + f"{int(round(100 * confidence))}% interval: "
+                (f"K = {', '.join(map(str, k_plans))} plans per window: a planner's K best, weighted by the softmax of their "
+                 "scores (the diffusion planner's K samples have equal scores: each weighs 1/K); retrieval's K nearest "
+                 "training windows and random's K uniform plans, 1/K each; reference = the ground truth of the windows "
+                 "with the same first and last action (the releases' grouping); ModePrec, ModeRec in %, KL and NLL in "
+                 "nats over whole plans, (release) = the PDPP/SCHEMA formula (docs/metrics.md). Cells: mean over seeds ["
+                 + f"{int(round(100 * confidence))}% interval: "
                  + INTERVAL_METHODS["seeds+videos/recomputed"] + "; every metric recomputed on each resample of test "
                  "videos, the references included]. Systems that return a single plan are not listed.") if md3 else "",
                 md3,
