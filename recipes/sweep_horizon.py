@@ -107,8 +107,8 @@ def run(cfg: DictConfig) -> Path:
             rows = {s: probabilistic[s][h] for s in systems if h in probabilistic[s]}
             if rows:
                 k = sorted({r["uncertainty"]["k"] for r in records if r["horizon"] == h and "uncertainty" in r})
-                table += (f"\n\nProbabilistic plans (the K = {', '.join(map(str, k))} best plans of each window, weighted by the "
-                          "softmax of their scores; reference = the test windows with the same first and last action; "
+                table += (f"\n\nProbabilistic plans (K = {', '.join(map(str, k))} plans per window: a planner's K best, weighted "
+                          "by the softmax of their scores, retrieval's K nearest windows 1/K each; reference = the test windows with the same first and last action; "
                           "ModePrec, ModeRec in %, KL, NLL in nats, (release) = the PDPP/SCHEMA formula; intervals recomputed "
                           "on each resample of test videos):\n\n" + metrics_table(rows, metrics=UNCERTAINTY_METRICS, fmt=divergence_fmt))
             tables.append(table)
