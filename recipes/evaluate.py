@@ -170,6 +170,8 @@ def check_options(cfg: DictConfig) -> None:
         raise ValueError(f"confidence: must be a number in (0, 1), got {cfg.confidence!r}")
     if not 0.0 < float(cfg.confidence) < 1.0:
         raise ValueError(f"confidence: must be in (0, 1), got {cfg.confidence}")
+    if cfg.get("plan_weights", "auto") not in ("auto", "softmax", "uniform"):
+        raise ValueError(f"plan_weights: {cfg.plan_weights!r} is not one of ['auto', 'softmax', 'uniform']")
 
 
 def load_for_evaluation(cfg: DictConfig, device):
@@ -228,7 +230,10 @@ def print_report(cfg, system, data, outcome, planning, walk, uncertainty, descri
         print("features: real CrossTask features")
     print(f"\nProcedure planning, % with {level} % bootstrap intervals over test {units}:\n" + metrics_table(headline))
     batch_label = "mIoU (whole split as one batch)" if miou_batch is None else f"mIoU (batch of {int(miou_batch)})"
-    print("\nNamed variants (docs/metrics.md), no intervals:\n" + metrics_table(variants, labels={"miou/batch": batch_label}))
+    cumulative = planning["metric_variants"].get("miou/cumulative_batch_size")
+    cumulative_label = "mIoU (cumulative, whole split)" if cumulative is None else f"mIoU (cumulative, batch of {int(cumulative)})"
+    print("\nNamed variants (docs/metrics.md), no intervals:\n"
+          + metrics_table(variants, labels={"miou/batch": batch_label, "miou/cumulative": cumulative_label}))
     if walk is not None:
         wm, wi = walk["metrics"], walk["intervals"]
         print(f"\nWalkthrough planning, {level} % bootstrap intervals over test {units}:\n" + metrics_table(
@@ -236,10 +241,13 @@ def print_report(cfg, system, data, outcome, planning, walk, uncertainty, descri
                     "pairwise_accuracy": (wm["pairwise_accuracy"], *wi["pairwise_accuracy"])}},
             fmt={"hamming_distance": plain}))
     if uncertainty is not None:
-        um = uncertainty["metrics"]
+        um, ui = uncertainty["metrics"], uncertainty["intervals"]
+        keys = ("mode_precision", "mode_recall", "kl", "nll", "kl/pdpp", "nll/pdpp")
         print(f"\nProbabilistic plans: the K = {uncertainty['k']} best plans per window, weights = {uncertainty['weights_description']}; "
-              f"reference = {uncertainty['groups']}; KL, NLL in nats over whole plans (docs/metrics.md); no intervals:\n"
-              + metrics_table({name: {k: um[k] for k in ("mode_precision", "mode_recall", "kl", "nll")}}, fmt={"kl": plain, "nll": plain}))
+              f"reference = {uncertainty['groups']}; KL, NLL in nats over whole plans, /pdpp = the release formula "
+              f"(docs/metrics.md); {level} % intervals: {uncertainty['interval']['description']}:\n"
+              + metrics_table({name: {k: (um[k], *ui[k]) for k in keys}},
+                              fmt={k: plain for k in keys if k.startswith(("kl", "nll"))}))
     from ddn_rl.evaluation.summaries import example_plans
 
     _, examples = example_plans(outcome.pred, outcome.gt, data.action_names, window=outcome.window, k=min(PRINTED_EXAMPLES, int(cfg.examples)))
@@ -307,7 +315,9 @@ def run(cfg: DictConfig) -> Path:
                                         n_resamples=int(cfg.bootstrap_resamples), device=device, interval=interval)
         finally:
             shown.close()
-    uncertainty = evaluate_uncertainty(outcome, data.num_actions, weights=cfg.get("plan_weights", "softmax"))
+    uncertainty = evaluate_uncertainty(outcome, data.num_actions, weights=cfg.get("plan_weights", "auto"),
+                                       confidence=float(cfg.confidence), n_resamples=int(cfg.bootstrap_resamples),
+                                       seed=int(cfg.seed), interval=interval)
     description = describe_evaluation(describe_protocol(data.curation_config), planning["interval"], planning["metric_variants"])
     print_report(cfg, system, data, outcome, planning, walk, uncertainty, description, plan_s, device)
 

@@ -45,7 +45,7 @@ def test_smoke_comparison_writes_both_tables(smoke_run):
     assert "Visual Ordering" not in table1 and "WLTDO" not in table2
     assert "T=3 SR" in table1 and "T=3 Hamming" in table2
     assert "interval over training seeds and test videos" in text and "- Protocol: split" in text
-    assert "## Table 3: probabilistic plans" in text and "no intervals" in text
+    assert "## Table 3: probabilistic plans" in text and "recomputed on each resample of test videos" in text
     assert "wrote" in proc.stdout
     # the logger (CSV here) gets each table as a table and its bar plot; the plots are also in the run dir
     for name, labels in (("table1_planning", PLANNERS), ("table2_walkthrough", WALKERS), ("table3_uncertainty", ["ddn"])):
@@ -84,7 +84,11 @@ def test_smoke_results_json_has_every_run_and_number(smoke_run):
     assert results["evaluation"]["protocol"]["split"].startswith("pdpp")
     assert "per_window" not in runs["ddn"]["planning"] and runs["ddn"]["planning"]["interval"]["method"] == "videos"
     assert {"mode_precision", "mode_recall", "kl", "nll"} <= set(runs["ddn"]["uncertainty"]["metrics"])
-    assert "ddn" in results["tables"]["uncertainty"]["3"] and "retrieval" not in results["tables"]["uncertainty"]["3"]
+    table3 = results["tables"]["uncertainty"]["3"]
+    assert {"ddn", "retrieval", "random"} <= set(table3) and "wltdo" not in table3  # systems with K plans only
+    assert runs["retrieval"]["uncertainty"]["weights"] == "system"  # its K nearest windows' plans, 1/K each
+    mean, low, high = table3["ddn"]["kl"]
+    assert low <= mean <= high and runs["ddn"]["uncertainty"]["interval"]["method"] == "videos/recomputed"
     assert results["data"]["3"]["feature_source"] == "standin"
     assert results["model_configs"]["wltdo"]["latent_dim"] == 16  # the smoke overrides, read once at the start
     assert set(results["model_configs"]) == set(PLANNERS) | set(WALKERS)

@@ -41,6 +41,9 @@ from ddn_rl.metrics.planning import PER_SAMPLE_METRIC_KEYS, accuracy_by_step, mi
 #: PDPP's MIoU1 batch: its evaluation batch of 256 windows over 8 GPUs, i.e. 32 per GPU, in the
 #: shuffled order of its DistributedSampler.
 MIOU_BATCH_SIZE = 32
+#: SCHEMA's evaluation batch (``scripts/eval_crosstask.sh``: 256, one GPU), taken in dataset order
+#: (its test loader does not shuffle): the batches of ``miou/cumulative``.
+MIOU_CUMULATIVE_BATCH_SIZE = 256
 from ddn_rl.metrics.walkthrough import hamming_distance, pairwise_accuracy, walkthrough_metrics
 
 
@@ -55,6 +58,7 @@ class PlanningOutcome:
     video: np.ndarray | None = None  # [N] the window's video (its ``episode``: index in the release); None if absent
     plans: np.ndarray | None = None  # [N, K, T] the system's K best plans, where it returns them (``plans``)
     plans_score: np.ndarray | None = None  # [N, K] their scores (higher is better)
+    plans_weight: np.ndarray | None = None  # [N, K] the system's own weights of its K plans, where it gives them
 
 
 @contextlib.contextmanager
@@ -90,7 +94,7 @@ def collect_plans(system, dataset, batch_size: int = 1024, device=None, extra_ke
     called with each window batch just before it is planned, in eval mode and without gradients (the
     validation adds up the loss there).
     """
-    windows, tasks, gts, preds, videos, top, top_score = [], [], [], [], [], [], []
+    windows, tasks, gts, preds, videos, top, top_score, top_weight = [], [], [], [], [], [], [], []
     with _evaluating(system):
         for batch in _windows(dataset, batch_size, shard):
             if on_batch is not None:
@@ -103,6 +107,8 @@ def collect_plans(system, dataset, batch_size: int = 1024, device=None, extra_ke
             if "plans" in planned.keys() and "plans_score" in planned.keys():
                 top.append(planned["plans"].to("cpu").long())
                 top_score.append(planned["plans_score"].to("cpu").double())
+                if "plans_weight" in planned.keys():
+                    top_weight.append(planned["plans_weight"].to("cpu").double())
             if plan.shape != batch["action"].shape:
                 raise RuntimeError(
                     f"{type(system).__name__}.plan returned plans of shape {tuple(plan.shape)}, expected {tuple(batch['action'].shape)}"
@@ -118,16 +124,19 @@ def collect_plans(system, dataset, batch_size: int = 1024, device=None, extra_ke
         empty = np.zeros((0, 0), dtype=np.int64)
         return PlanningOutcome(window=None, task=None, gt=empty, pred=empty)
     cat = lambda xs: torch.cat(xs).numpy()  # noqa: E731
-    plans = plans_score = None
+    plans = plans_score = plans_weight = None
     if len(top) == len(preds) and len({t.shape[1] for t in top}) == 1:
         plans, plans_score = cat(top), cat(top_score)
+        plans_weight = cat(top_weight) if len(top_weight) == len(preds) else None
     return PlanningOutcome(window=_first_step(windows, len(preds)), task=_first_step(tasks, len(preds)),
                            gt=cat(gts), pred=cat(preds), video=_first_step(videos, len(preds)),
-                           plans=plans, plans_score=plans_score)
+                           plans=plans, plans_score=plans_score, plans_weight=plans_weight)
 
 
 #: How a system's K plan scores become the weights of its plan distribution.
 PLAN_WEIGHTS = {
+    "auto": "the system's own weights of its K plans where it gives them (plans_weight: 1/K for retrieval's K nearest "
+            "windows and random's K uniform plans), else the softmax of their scores",
     "softmax": "softmax of the K plan scores (the scores as log-weights: for score=likelihood, the "
                "likelihoods renormalised over the K plans); -inf scores weigh 0",
     "uniform": "1/K for each of the K plans",
@@ -141,8 +150,8 @@ def plan_weights(scores: np.ndarray, method: str = "softmax") -> np.ndarray:
         >>> plan_weights(np.array([[0.0, np.log(3.0)], [1.0, -np.inf]])).round(3).tolist()
         [[0.25, 0.75], [1.0, 0.0]]
     """
-    if method not in PLAN_WEIGHTS:
-        raise ValueError(f"plan_weights: {method!r} is not one of {', '.join(map(repr, PLAN_WEIGHTS))}")
+    if method not in PLAN_WEIGHTS or method == "auto":
+        raise ValueError(f"plan_weights: {method!r} is not one of 'softmax', 'uniform'")
     s = np.asarray(scores, dtype=np.float64)
     if method == "uniform":
         return np.full(s.shape, 1.0 / s.shape[1])
@@ -154,29 +163,57 @@ def plan_weights(scores: np.ndarray, method: str = "softmax") -> np.ndarray:
     return np.where(total > 0, w / np.where(total > 0, total, 1.0), 1.0 / s.shape[1])
 
 
-def evaluate_uncertainty(outcome: PlanningOutcome, num_actions: int, weights: str = "softmax",
-                         prior_weight: float = 1.0) -> dict | None:
+def evaluate_uncertainty(outcome: PlanningOutcome, num_actions: int, weights: str = "auto",
+                         prior_weight: float = 1.0, confidence: float = 0.9, n_resamples: int = 1000, seed: int = 0,
+                         interval: str = "videos", keep_resamples: bool = False) -> dict | None:
     """ModePrec, ModeRec, KL, NLL (and their variants, :mod:`ddn_rl.metrics.uncertainty`) of the
-    system's K plans per window, weighted by ``weights``; ``None`` when the system returned no K plans.
+    system's K plans per window, weighted by ``weights``, with intervals; ``None`` when the system
+    returned no K plans.
+
+    ``weights`` (:data:`PLAN_WEIGHTS`): ``"auto"`` takes the system's ``plans_weight`` where it returned
+    them and the softmax of ``plans_score`` otherwise; ``"softmax"`` or ``"uniform"`` force one rule.
 
     Every test window is a query; its reference distribution is the ground truth of the windows with
-    the same first and last action (the releases' grouping). No intervals.
+    the same first and last action (the releases' grouping). The intervals resample test videos
+    (``interval='videos'``; ``'windows'``: windows i.i.d.) and recompute every metric on each resample,
+    the references included (:mod:`ddn_rl.metrics.uncertainty_bootstrap`): ``value ± t_{V-1} · sd``.
+    With ``keep_resamples`` the resampled values stay under ``"resamples"`` (``{metric: [R]}``, for the
+    interval over training seeds; not for results files).
     """
     if outcome.plans is None:
         return None
+    from ddn_rl.metrics.bootstrap import seed_resample_interval
     from ddn_rl.metrics.uncertainty import uncertainty_metrics
+    from ddn_rl.metrics.uncertainty_bootstrap import RESAMPLED_UNCERTAINTY_KEYS, uncertainty_resamples
 
-    w = plan_weights(outcome.plans_score, weights)
+    if weights not in PLAN_WEIGHTS:
+        raise ValueError(f"plan_weights: {weights!r} is not one of {', '.join(map(repr, PLAN_WEIGHTS))}")
+    groups, method = interval_groups(outcome.video, interval)
+    own = weights == "auto" and outcome.plans_weight is not None
+    used = "system" if own else ("softmax" if weights == "auto" else weights)
+    w = outcome.plans_weight if own else plan_weights(outcome.plans_score, used)
     metrics = uncertainty_metrics(outcome.plans, outcome.gt, num_actions=num_actions, weights=w, prior_weight=prior_weight)
-    return {
+    resamples = uncertainty_resamples(outcome.plans, outcome.gt, num_actions, units=groups, n_resamples=n_resamples,
+                                      seed=seed, weights=w, prior_weight=prior_weight)
+    record = interval_record(f"{method}/recomputed", confidence, n_resamples, groups, outcome.gt.shape[0])
+    n_units = record["num_videos"] or record["num_windows"]
+    intervals = {k: list(seed_resample_interval([metrics[k]], resamples[k][None], n_units, confidence)[1:])
+                 for k in RESAMPLED_UNCERTAINTY_KEYS}
+    out = {
         "metrics": metrics,
+        "intervals": intervals,
+        "interval": record,
         "k": int(outcome.plans.shape[1]),
-        "weights": weights,
-        "weights_description": PLAN_WEIGHTS[weights],
+        "weights": used,
+        "weights_description": "the system's own weights (plans_weight)" if own else PLAN_WEIGHTS[used],
         "prior_weight": prior_weight,
         "groups": "windows with the same first and last ground-truth action (P3IV/PDPP/SCHEMA releases)",
         "num_windows": int(outcome.gt.shape[0]),
     }
+    if keep_resamples:
+        out["resamples"] = resamples
+        out["video"] = groups
+    return out
 
 
 def interval_groups(video, interval: str):
@@ -203,11 +240,14 @@ def interval_record(method: str, confidence: float, n_resamples: int, groups, n:
     }
 
 
-def metric_variants(miou_batch_size: int | None = MIOU_BATCH_SIZE, seed: int = 0) -> dict:
+def metric_variants(miou_batch_size: int | None = MIOU_BATCH_SIZE, seed: int = 0,
+                    cumulative_batch_size: int | None = MIOU_CUMULATIVE_BATCH_SIZE) -> dict:
     """How each named variant was computed (written next to the numbers; ``docs/metrics.md``)."""
     batch = ("the whole split as one batch" if miou_batch_size is None else
              f"batches of {miou_batch_size} windows in a random order (seed {seed}), averaged weighted by batch size "
              "(PDPP's MIoU1: 256 per evaluation step over 8 GPUs = 32 per GPU, shuffled)")
+    cumulative = ("the whole split as one batch" if cumulative_batch_size is None else
+                  f"batches of {cumulative_batch_size} consecutive windows in the split's order")
     return {
         "success_rate": "every step right, mean over windows",
         "mean_accuracy": "per-position accuracy over all N·T positions",
@@ -215,6 +255,10 @@ def metric_variants(miou_batch_size: int | None = MIOU_BATCH_SIZE, seed: int = 0
         "miou": "set IoU per window, mean over windows (PDPP's MIoU2)",
         "miou/batch": "set IoU of all ids pooled over " + batch,
         "miou/batch_size": miou_batch_size,
+        "miou/cumulative": "SCHEMA's non-Viterbi accuracy() mIoU: window i scores the set IoU of the ids pooled over "
+                           "windows 0…i of its batch, mean over windows, over " + cumulative
+                           + " (SCHEMA: 256 per batch, test loader not shuffled)",
+        "miou/cumulative_batch_size": cumulative_batch_size,
         "miou/bitwise": "bitwise AND/OR of the ids per window, mean over windows, on this vocabulary's 0-based ids "
                         "(depends on the id numbering; not comparable with P3IV's or SCHEMA's numbers)",
         "first_step_accuracy": "first action right", "last_step_accuracy": "last action right",
@@ -229,13 +273,15 @@ def evaluate_planning(
     interval: str = "videos",
     miou_batch_size: int | None = MIOU_BATCH_SIZE,
     keep_per_window: bool = False,
+    cumulative_batch_size: int | None = MIOU_CUMULATIVE_BATCH_SIZE,
 ) -> dict:
     """Every named metric, a bootstrap interval for each per-window metric, and accuracy by step.
 
     ``interval='videos'`` (default) resamples test videos (all windows of a video together, from
     ``outcome.video``); ``'windows'`` resamples windows i.i.d. (understates the error). ``miou/batch`` is
     computed over batches of ``miou_batch_size`` windows in a seeded random order (``None``: the whole
-    split as one batch). ``result["interval"]`` and ``result["metric_variants"]`` say how. With
+    split as one batch), ``miou/cumulative`` over batches of ``cumulative_batch_size`` consecutive windows
+    in the split's order (SCHEMA's). ``result["interval"]`` and ``result["metric_variants"]`` say how. With
     ``keep_per_window`` the per-window values and video ids are kept under ``"per_window"`` and
     ``"video"`` (numpy arrays; for aggregating over seeds, not for results files).
     """
@@ -243,6 +289,7 @@ def evaluate_planning(
     metrics = planning_metrics(outcome.pred, outcome.gt)
     order = np.random.default_rng(seed).permutation(len(outcome.gt))
     metrics["miou/batch"] = miou(outcome.pred[order], outcome.gt[order], variant="batch", batch_size=miou_batch_size)
+    metrics["miou/cumulative"] = miou(outcome.pred, outcome.gt, variant="cumulative", batch_size=cumulative_batch_size)
     per_window = per_sample_metrics(outcome.pred, outcome.gt)
     intervals = {
         key: list(bootstrap_interval(per_window[key], confidence=confidence, n_resamples=n_resamples, seed=seed, groups=groups))
@@ -253,7 +300,7 @@ def evaluate_planning(
         "intervals": intervals,
         "confidence": confidence,
         "interval": interval_record(method, confidence, n_resamples, groups, len(outcome.gt)),
-        "metric_variants": metric_variants(miou_batch_size, seed),
+        "metric_variants": metric_variants(miou_batch_size, seed, cumulative_batch_size),
         "accuracy_by_step": accuracy_by_step(outcome.pred, outcome.gt).tolist(),
         "num_windows": int(outcome.gt.shape[0]),
         "horizon": int(outcome.gt.shape[1]),
