@@ -87,6 +87,70 @@ def test_likelihood_score_equals_exhaustive_search(cls, goal_term):
     assert planner.search.distance_weight(T - 1, T) == 0.5 / 0.25
 
 
+def reference_beam(ddn, td, horizon, width, k, prior_weight, weights):
+    """Beam search with plain ddn.propose / ddn.transition on every child; ``weights[t]`` is w after t + 1 actions."""
+    with torch.no_grad():
+        x0, goal = ddn.encode(td["observation"]), ddn.encode(td["goal_observation"])
+        plans = []
+        for i in range(td.shape[0]):
+            beams = [((), x0[i], None, 0.0)]  # (actions, state, P's hidden, Σ log P)
+            for t in range(horizon):
+                children = []
+                for actions, x, hidden, cum in beams:
+                    prev = torch.tensor([actions[-1] if actions else ddn.start_token])
+                    logits, nxt = ddn.propose(x[None], prev, goal[i : i + 1], hidden)
+                    log_p = torch.log_softmax(logits, -1)[0]
+                    for a in log_p.topk(k).indices.tolist():
+                        child = ddn.transition(x[None], torch.tensor([a]))[0]
+                        c = cum + float(log_p[a])
+                        score = -weights[t] * float((child - goal[i]).pow(2).sum()) + prior_weight * c
+                        children.append((score, (*actions, a), child, nxt, c))
+                children.sort(key=lambda c: -c[0])
+                beams = [c[1:] for c in children[:width]]
+            plans.append([c[0] for c in beams])
+    return torch.tensor(plans)
+
+
+@pytest.mark.parametrize("goal_term", ["every", "final"])
+def test_pruned_likelihood_beam_equals_a_plain_beam_search(goal_term):
+    """With goal_term="final" the partial plans are ranked by λ Σ log P alone and T steps only the survivors."""
+    ddn, td = make_ddn(num_actions=7, residual=True), queries(5)
+    with torch.no_grad():
+        ddn.goal_variance[:4] = torch.tensor([0.25, 2.0, 4.0, 8.0])
+    planner = BeamPlanner(ddn, 4, beam_width=3, expand_k=2, prior_weight=1.0, score="likelihood", goal_term=goal_term)
+    weights = [planner.search.distance_weight(t, 4) for t in range(4)]
+    assert (weights[0] == 0.0) == (goal_term == "final")
+    stepped = []
+    successors = ddn.forward_dynamics.successors
+    goal_offsets = ddn.forward_dynamics.goal_offsets
+    ddn.forward_dynamics.successors = lambda table, x, a, *rest: stepped.append(a.numel()) or successors(table, x, a, *rest)
+    ddn.forward_dynamics.goal_offsets = lambda table, x, a, *rest: stepped.append(a.numel()) or goal_offsets(table, x, a, *rest)
+    out = planner.plan(td.clone())
+    assert torch.equal(out["plans"], reference_beam(ddn, td, 4, 3, 2, 1.0, weights))
+    # T's work, 5 queries expanding 2 actions per beam (1, 2, 3, 3 beams): every child, or with "final" only
+    # the (at most 3) survivors of each query before the last step
+    assert stepped == ([5 * 2, 5 * 3, 5 * 3, 5 * 3 * 2] if goal_term == "final" else [5 * 2, 5 * 2 * 2, 5 * 3 * 2, 5 * 3 * 2])
+
+
+def test_distance_beam_equals_a_plain_beam_search():
+    ddn, td = make_ddn(num_actions=7), queries(5)
+    out = BeamPlanner(ddn, 3, beam_width=4, expand_k=3).plan(td.clone())
+    assert torch.equal(out["plans"], reference_beam(ddn, td, 3, 4, 3, 0.0, [1.0] * 3))
+
+
+def test_max_candidates_bounds_the_blocks_without_changing_the_plans():
+    ddn, td = make_ddn(num_actions=7), queries(9)
+    planner = BeamPlanner(ddn, 3, beam_width=5, expand_k=4, chunk_size=8, max_candidates=45)
+    assert planner.block_size(torch.device("cpu"), 9) == 2  # 45 // (5 · 4) queries per block
+    assert BeamPlanner(ddn, 3, beam_width=5, expand_k=4, max_candidates=7).block_size(torch.device("cpu"), 9) == 1  # at least one
+    assert BeamPlanner(ddn, 3, beam_width=5, chunk_size=None, max_candidates=None).block_size(torch.device("cpu"), 9) == 9
+    assert BeamPlanner(make_ddn(num_actions=105), 3, beam_width=80).block_size(torch.device("cpu"), 1024) == 2  # CPU_MAX_CANDIDATES // 80²
+    whole = BeamPlanner(ddn, 3, beam_width=5, expand_k=4, chunk_size=None, max_candidates=None).plan(td.clone())
+    assert torch.equal(planner.plan(td.clone())["plans"], whole["plans"])
+    with pytest.raises(PlanningInputError, match="max_candidates must be an integer >= 1"):
+        BeamPlanner(ddn, 3, max_candidates=0)
+
+
 def test_calibrated_goal_variance_is_t_s_error_to_the_goal_and_travels_with_the_weights():
     from ddn_rl.planners.calibration import calibrate_goal_variance
 

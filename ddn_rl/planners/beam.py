@@ -44,12 +44,17 @@ from ddn_rl.modules.dynamics import ScratchMemory
 from ddn_rl.planners.base import LatentMPCPlanner, intra_op_threads
 from ddn_rl.planners.search import PlanningInputError, SearchStart, positive_int
 
-__all__ = ["BeamPlanner", "CPU_CHUNK_SIZE", "CUDA_CHUNK_SIZE"]
+__all__ = ["BeamPlanner", "CPU_CHUNK_SIZE", "CUDA_CHUNK_SIZE", "CPU_MAX_CANDIDATES", "CUDA_MAX_CANDIDATES"]
 
 #: queries per block on CPU: 16-64 measured alike on a 2-core Xeon (benchmarks/plan.py), 32 best
 CPU_CHUNK_SIZE = 32
 #: queries per block on CUDA (about 200 MB of candidate states per block at η = k = 20, L = 128)
 CUDA_CHUNK_SIZE = 1024
+#: children a block may hold on CPU (η · k each query): bounds the scratch memory (about 1.5 KB a child at
+#: L = 128), so wide beams search fewer queries per block (beam 80: 2) instead of growing it
+CPU_MAX_CANDIDATES = 16_384
+#: the same on CUDA (a block of 1,024 queries at η = k = 20 holds 409,600)
+CUDA_MAX_CANDIDATES = 1 << 19
 
 
 class BeamPlanner(LatentMPCPlanner):
@@ -70,6 +75,9 @@ class BeamPlanner(LatentMPCPlanner):
         chunk_size: queries searched together; ``None``: all at once; ``"auto"`` (default):
             :data:`CPU_CHUNK_SIZE` on CPU (measured best here, in cache), :data:`CUDA_CHUNK_SIZE`
             on CUDA (enough work per kernel; not measured: no GPU was available).
+        max_candidates: the most children a block holds (``η · k`` per query), which bounds the scratch
+            memory; blocks are cut to fit (at least one query). ``"auto"`` (default):
+            :data:`CPU_MAX_CANDIDATES` on CPU, :data:`CUDA_MAX_CANDIDATES` on CUDA; ``None``: no bound.
         workers: CPU threads that search blocks of queries side by side, each with one intra-op
             thread (default: ``torch.get_num_threads()``; 1 = one block after the other, with
             torch's intra-op threads). Not used on CUDA.
@@ -88,24 +96,41 @@ class BeamPlanner(LatentMPCPlanner):
         score: str = "distance",
         goal_term: str = "every",
         chunk_size: int | str | None = "auto",
+        max_candidates: int | str | None = "auto",
         workers: int | None = None,
         action_key="action",
     ):
         super().__init__(ddn, horizon, beam_width, expand_k, prior_weight, expansion, mode, score, goal_term, action_key)
-        if chunk_size is not None and chunk_size != "auto":
-            try:
-                chunk_size = positive_int("chunk_size", chunk_size)
-            except PlanningInputError:
-                raise PlanningInputError(f'chunk_size must be an integer >= 1, "auto" or None, got {chunk_size!r}') from None
-        self.chunk_size = chunk_size
+        self.chunk_size = self._size_or_auto("chunk_size", chunk_size)
+        self.max_candidates = self._size_or_auto("max_candidates", max_candidates)
         self.workers = None if workers is None else positive_int("workers", workers)
+
+    @staticmethod
+    def _size_or_auto(name: str, value):
+        if value is None or value == "auto":
+            return value
+        try:
+            return positive_int(name, value)
+        except PlanningInputError:
+            raise PlanningInputError(f'{name} must be an integer >= 1, "auto" or None, got {value!r}') from None
+
+    def block_size(self, device: torch.device, queries: int) -> int:
+        """Queries per block: ``chunk_size``, cut so that a block holds at most ``max_candidates`` children."""
+        cuda = device.type == "cuda"
+        step = self.chunk_size
+        if step == "auto":
+            step = CUDA_CHUNK_SIZE if cuda else CPU_CHUNK_SIZE
+        step = max(queries, 1) if step is None else step
+        cap = self.max_candidates
+        if cap == "auto":
+            cap = CUDA_MAX_CANDIDATES if cuda else CPU_MAX_CANDIDATES
+        if cap is not None:
+            step = min(step, max(1, cap // (self.beam_width * self.num_expanded)))
+        return step
 
     def _search(self, start: SearchStart, horizon: int) -> dict:
         n = start.state.shape[0]
-        step = self.chunk_size
-        if step == "auto":
-            step = CUDA_CHUNK_SIZE if start.state.device.type == "cuda" else CPU_CHUNK_SIZE
-        step = max(n, 1) if step is None else step
+        step = self.block_size(start.state.device, n)
         ctx = self.search.context()
         blocks = [
             SearchStart(
@@ -165,15 +190,11 @@ class BeamPlanner(LatentMPCPlanner):
                 root_hidden = next_hidden[:, 0]
             cand_actions, cand_log_prior = search.candidates(log_prior, k, self.expansion)  # [q, n, k]
             cand_cum = cum[:, :, None] + cand_log_prior
-            # [q, n, k, L] in scratch memory (the successors, or their offsets to the goal), [q, n, k]
-            cand_values, scores, goal_relative = search.expand(
-                ctx, state, cand_actions, goal[:, :, None], cand_cum, search.distance_weight(t, horizon)
-            )
-            best, index = scores.reshape(q, -1).topk(min(self.beam_width, scores[0].numel()), dim=1)  # best first
+            width = min(self.beam_width, cand_actions[0].numel())
+            best, index, state = search.select(
+                ctx, state, cand_actions, goal, cand_cum, search.distance_weight(t, horizon), width
+            )  # best first
             parent = torch.div(index, cand_actions.shape[-1], rounding_mode="floor")
-            state = cand_values.reshape(q, -1, latent)[rows, index]
-            if goal_relative:
-                state += goal
             prev = cand_actions.reshape(q, -1)[rows, index]
             cum = cand_cum.reshape(q, -1)[rows, index]
             if next_hidden is not None:  # one parent (the root): its state broadcasts over the children

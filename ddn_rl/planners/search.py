@@ -340,6 +340,35 @@ class LatentSearch:
         sq = torch.linalg.vector_norm(values, dim=-1).square_()
         return values, plan_score(sq, cum_log_prior, distance_weight, self.prior_weight, inplace=True), True
 
+    def select(self, ctx: SearchContext, state: torch.Tensor, actions: torch.Tensor, goal: torch.Tensor,
+               cum_log_prior: torch.Tensor, distance_weight: float, width: int) -> tuple:
+        """The ``width`` best children of each query's beams: ``(scores [q, width] best first, index [q, width], states [q, width, L])``.
+
+        ``state [q, n, L]`` are the beams, ``actions [q, n, k]`` the actions they expand with ``Σ log P``
+        ``cum_log_prior [q, n, k]``, ``goal [q, 1, L]``; ``index`` points into the ``n · k`` children and
+        ``states`` are the chosen children's. The children are ranked by :meth:`score` with ``distance_weight``:
+        ``no_t``: by ``Σ log P``, the states stay the parents'; ``distance_weight == 0`` (the likelihood
+        score's partial plans with ``goal_term="final"``): by ``λ Σ log P``, which does not depend on the
+        children's states, so T steps only the ``width`` survivors; otherwise T steps and scores every
+        child (:meth:`expand`).
+        """
+        q, n, k = actions.shape
+        rows = torch.arange(q, device=state.device)[:, None]
+        if not self.uses_dynamics:
+            best, index = cum_log_prior.reshape(q, -1).topk(width, dim=1)
+            return best, index, state[rows, torch.div(index, k, rounding_mode="floor")]
+        if distance_weight == 0.0:
+            best, index = plan_score(cum_log_prior, cum_log_prior, 0.0, self.prior_weight).reshape(q, -1).topk(width, dim=1)
+            parents = state[rows, torch.div(index, k, rounding_mode="floor")]
+            chosen = actions.reshape(q, -1)[rows, index]
+            return best, index, self.successors(ctx, parents, chosen[..., None])[..., 0, :]
+        values, scores, relative = self.expand(ctx, state, actions, goal[:, :, None], cum_log_prior, distance_weight)
+        best, index = scores.reshape(q, -1).topk(width, dim=1)
+        states = values.reshape(q, -1, values.shape[-1])[rows, index]
+        if relative:
+            states += goal
+        return best, index, states
+
     def score(self, state: torch.Tensor, goal: torch.Tensor, cum_log_prior: torch.Tensor, ctx: SearchContext | None = None,
               distance_weight: float = 1.0) -> torch.Tensor:
         """The plan score (higher is better) of nodes whose newest state is ``state``.
