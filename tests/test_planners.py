@@ -117,7 +117,7 @@ def test_pruned_likelihood_beam_equals_a_plain_beam_search(goal_term):
     ddn, td = make_ddn(num_actions=7, residual=True), queries(5)
     with torch.no_grad():
         ddn.goal_variance[:4] = torch.tensor([0.25, 2.0, 4.0, 8.0])
-    planner = BeamPlanner(ddn, 4, beam_width=3, expand_k=2, prior_weight=1.0, score="likelihood", goal_term=goal_term)
+    planner = BeamPlanner(ddn, 4, beam_width=3, expand_k=2, prior_weight=1.0, score="likelihood", goal_term=goal_term, workers=1)
     weights = [planner.search.distance_weight(t, 4) for t in range(4)]
     assert (weights[0] == 0.0) == (goal_term == "final")
     stepped = []
@@ -136,6 +136,27 @@ def test_distance_beam_equals_a_plain_beam_search():
     ddn, td = make_ddn(num_actions=7), queries(5)
     out = BeamPlanner(ddn, 3, beam_width=4, expand_k=3).plan(td.clone())
     assert torch.equal(out["plans"], reference_beam(ddn, td, 3, 4, 3, 0.0, [1.0] * 3))
+
+
+def test_small_searches_run_on_one_intra_op_thread_and_batches_feed_every_worker():
+    ddn, td = make_ddn(num_actions=7), queries(8)
+    planner = BeamPlanner(ddn, 3, beam_width=4, workers=2)
+    seen = []
+    block = planner._search_block
+    planner._search_block = lambda ctx, start, horizon: seen.append((start.state.shape[0], torch.get_num_threads())) or block(ctx, start, horizon)
+    threads = torch.get_num_threads()
+    out = planner.plan(td[:1].clone())
+    assert seen == [(1, 1)] and torch.get_num_threads() == threads  # one block: one intra-op thread, then restored
+    seen.clear()
+    together = planner.plan(td.clone())
+    assert sorted(seen) == [(4, 1), (4, 1)]  # 8 queries, 2 workers: 2 blocks, side by side
+    assert torch.equal(together["plan"][:1], out["plan"])
+    sequential = BeamPlanner(ddn, 3, beam_width=4, workers=1)  # workers=1: torch's own intra-op threads
+    block = sequential._search_block
+    sequential._search_block = lambda ctx, start, horizon: seen.append(torch.get_num_threads()) or block(ctx, start, horizon)
+    seen.clear()
+    sequential.plan(td[:1].clone())
+    assert seen == [threads]
 
 
 def test_max_candidates_bounds_the_blocks_without_changing_the_plans():

@@ -113,6 +113,10 @@ class LatentMPCPlanner(MPCPlannerBase):
     def _search(self, start: SearchStart, horizon: int) -> dict:
         raise NotImplementedError
 
+    def _plan_threads(self, queries: int) -> int | None:
+        """torch's intra-op threads while ``queries`` queries are encoded and searched (None: unchanged)."""
+        return None
+
     # public API -----------------------------------------------------------------------------------
     def plan(self, td: TensorDictBase, horizon: int | None = None) -> TensorDictBase:
         """Plan every query of ``td`` (any batch shape ``*B``) and write the results into it.
@@ -125,7 +129,7 @@ class LatentMPCPlanner(MPCPlannerBase):
         horizon = self.horizon if horizon is None else positive_int("horizon", horizon)
         if td.batch_size.numel() == 0:
             raise PlanningInputError(f"nothing to plan: the tensordict has batch size {tuple(td.batch_size)}")
-        with torch.no_grad():
+        with torch.no_grad(), intra_op_threads(self._plan_threads(td.batch_size.numel())):
             start = self.search.start(td)
             result = self._search(start, horizon)
         out = {
@@ -154,7 +158,7 @@ class LatentMPCPlanner(MPCPlannerBase):
             if (left != left[0]).any():
                 raise PlanningInputError("MPC planning needs the same step_count for every query of a batch")
             remaining = max(int(left[0]), 1)
-        with torch.no_grad():
+        with torch.no_grad(), intra_op_threads(self._plan_threads(td.batch_size.numel())):
             start = self.search.start(td)
             result = self._search(start, remaining)
         shape = start.batch_shape

@@ -80,7 +80,8 @@ class BeamPlanner(LatentMPCPlanner):
             :data:`CPU_MAX_CANDIDATES` on CPU, :data:`CUDA_MAX_CANDIDATES` on CUDA; ``None``: no bound.
         workers: CPU threads that search blocks of queries side by side, each with one intra-op
             thread (default: ``torch.get_num_threads()``; 1 = one block after the other, with
-            torch's intra-op threads). Not used on CUDA.
+            torch's intra-op threads). Batches of at least ``2 · workers`` queries are cut so that every
+            worker gets a block; a search that is one block runs on one intra-op thread. Not used on CUDA.
         action_key: where ``forward`` writes the action.
     """
 
@@ -128,9 +129,31 @@ class BeamPlanner(LatentMPCPlanner):
             step = min(step, max(1, cap // (self.beam_width * self.num_expanded)))
         return step
 
+    def _workers(self) -> int:
+        return self.workers if self.workers is not None else torch.get_num_threads()
+
+    def _blocks(self, device: torch.device, queries: int) -> int:
+        """Queries per block: :meth:`block_size`, cut so that every CPU worker gets a block (of at least 2 queries)."""
+        step = self.block_size(device, queries)
+        workers = self._workers()
+        if device.type == "cpu" and workers > 1 and queries >= 2 * workers:
+            step = min(step, -(-queries // workers))
+        return step
+
+    def _plan_threads(self, queries: int) -> int | None:
+        """One intra-op thread for a search that is one CPU block (with ``workers`` other than 1).
+
+        Its ops are small: splitting them over threads gains little, and on a shared machine a 2-thread
+        op waits for a descheduled thread (measured: one query in 380 ms with 2 threads, 3 ms with 1).
+        """
+        device = self.search.device
+        if device.type != "cpu" or self.workers == 1 or queries > self._blocks(device, queries):
+            return None
+        return 1
+
     def _search(self, start: SearchStart, horizon: int) -> dict:
         n = start.state.shape[0]
-        step = self.block_size(start.state.device, n)
+        step = self._blocks(start.state.device, n)
         ctx = self.search.context()
         blocks = [
             SearchStart(
@@ -142,7 +165,7 @@ class BeamPlanner(LatentMPCPlanner):
             )
             for i in range(0, n, step)
         ]
-        workers = self.workers if self.workers is not None else torch.get_num_threads()
+        workers = self._workers()
         if len(blocks) > 1 and workers > 1 and start.state.device.type == "cpu":
             parts = self._search_blocks_in_threads(ctx, blocks, horizon, min(workers, len(blocks)))
         else:
