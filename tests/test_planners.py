@@ -449,6 +449,12 @@ def test_sampled_expansion():
     assert torch.equal(first["plans"], again["plans"])
     plans = first["plans"].reshape(-1, T)
     assert len(set(map(tuple, plans.tolist()))) == plans.shape[0]  # no plan twice
+    # each block draws from its own generator, seeded in block order: the threads do not change the draws
+    runs = []
+    for workers in (1, 3, 3):
+        torch.manual_seed(1)
+        runs.append(BeamPlanner(ddn, T, beam_width=4, expand_k=3, expansion="sample", chunk_size=1, workers=workers).plan(td.clone())["plans"])
+    assert torch.equal(runs[0], runs[1]) and torch.equal(runs[1], runs[2])
 
 
 def test_queue_planner_paper_defaults_and_epsilon():

@@ -165,6 +165,12 @@ class BeamPlanner(LatentMPCPlanner):
             )
             for i in range(0, n, step)
         ]
+        if self.expansion == "sample" and self.search.uses_prior:
+            # each block draws from its own generator, seeded in block order from torch's: reproducible
+            # under torch.manual_seed whichever thread searches which block when
+            device = start.state.device
+            for block, seed in zip(blocks, torch.randint(2**62, (len(blocks),)).tolist()):
+                block.generator = torch.Generator(device).manual_seed(seed)
         workers = self._workers()
         if len(blocks) > 1 and workers > 1 and start.state.device.type == "cpu":
             parts = self._search_blocks_in_threads(ctx, blocks, horizon, min(workers, len(blocks)))
@@ -211,7 +217,7 @@ class BeamPlanner(LatentMPCPlanner):
             log_prior, next_hidden = search.log_prior(ctx, state, prev, goal, hidden)
             if t == 0 and next_hidden is not None:
                 root_hidden = next_hidden[:, 0]
-            cand_actions, cand_log_prior = search.candidates(log_prior, k, self.expansion)  # [q, n, k]
+            cand_actions, cand_log_prior = search.candidates(log_prior, k, self.expansion, start.generator)  # [q, n, k]
             cand_cum = cum[:, :, None] + cand_log_prior
             width = min(self.beam_width, cand_actions[0].numel())
             best, index, state = search.select(

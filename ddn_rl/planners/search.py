@@ -108,6 +108,7 @@ class SearchStart:
     prev_action: torch.Tensor  # [N] int64
     hidden: torch.Tensor | None  # P's recurrent state [N, layers, H] (None: zeros / no P)
     batch_shape: torch.Size  # the queries' batch shape (N = its product)
+    generator: torch.Generator | None = None  # the draws of expansion="sample" (None: torch's global generator)
 
 
 @dataclass
@@ -289,11 +290,11 @@ class LatentSearch:
             return torch.log_softmax(logits, dim=-1), next_hidden
         return self.ddn.conjugate_dynamics.log_prior_step(ctx.prior_tables, state, prev_action, goal, hidden)
 
-    def candidates(self, log_prior: torch.Tensor, k: int, expansion: str = "topk"):
+    def candidates(self, log_prior: torch.Tensor, k: int, expansion: str = "topk", generator: torch.Generator | None = None):
         """The ``k`` actions each node expands, ``(actions [..., k], their log P [..., k])``.
 
         ``no_p`` or ``k >= A``: every action. ``topk``: P's ``k`` most likely. ``sample``: ``k``
-        distinct actions drawn from P (Gumbel top-k, without replacement).
+        distinct actions drawn from P (Gumbel top-k, without replacement), with ``generator``.
         """
         num = self.num_actions
         if not self.uses_prior or k >= num:
@@ -301,7 +302,7 @@ class LatentSearch:
             return actions, log_prior
         keys = log_prior
         if expansion == "sample":
-            uniform = torch.rand_like(log_prior).clamp_(1e-20, 1.0)
+            uniform = torch.rand(log_prior.shape, device=log_prior.device, dtype=log_prior.dtype, generator=generator).clamp_(1e-20, 1.0)
             keys = log_prior - torch.log(-torch.log(uniform))
         actions = keys.topk(k, dim=-1, sorted=False).indices  # their order does not matter
         return actions, log_prior.gather(-1, actions)
