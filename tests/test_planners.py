@@ -316,6 +316,36 @@ def test_a_users_own_t_and_p_plug_into_the_planners(score):
         assert torch.allclose(out["plan_states"], ref["plan_states"], atol=1e-5)
 
 
+def test_search_tables_are_kept_until_the_weights_change():
+    ddn, td = make_ddn(num_actions=7), queries(4)
+    planner = BeamPlanner(ddn, T, beam_width=4)
+    search = planner.search
+    first, again = search.context(), search.context()
+    assert first.dynamics_table is again.dynamics_table and first.prior_tables is again.prior_tables  # kept
+    assert first.scratch is not again.scratch  # fresh scratch memory for every search
+    assert not first.dynamics_table.requires_grad
+    before = planner.plan(td.clone())["plans"]
+
+    def fresh():
+        return BeamPlanner(ddn, T, beam_width=4).plan(td.clone())["plans"]
+
+    optimizer = torch.optim.SGD(ddn.parameters(), lr=5.0)  # an optimizer step writes in place
+    ddn.embed(torch.arange(7)).pow(2).sum().backward()
+    optimizer.step()
+    assert search.context().dynamics_table is not first.dynamics_table
+    after = planner.plan(td.clone())["plans"]
+    assert torch.equal(after, fresh()) and not torch.equal(after, before)
+    other = make_ddn(seed=4, num_actions=7)
+    ddn.load_state_dict(other.state_dict())  # in place too
+    assert torch.equal(planner.plan(td.clone())["plans"], fresh())
+    ddn.forward_dynamics = other.forward_dynamics  # another module
+    assert torch.equal(planner.plan(td.clone())["plans"], fresh())
+    with torch.no_grad():  # writes through .data bypass the version counters: clear_cache()
+        ddn.conjugate_dynamics.head.weight.data.mul_(-1.0)
+    search.clear_cache()
+    assert torch.equal(planner.plan(td.clone())["plans"], fresh())
+
+
 def test_scratch_memory_gives_the_same_successors_and_scores():
     ddn = make_ddn(forward_layers=3)
     search = LatentSearch(ddn)

@@ -52,7 +52,7 @@ Examples:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple, Sequence
 
 import torch
@@ -295,10 +295,16 @@ class GRU(nn.Module):
 
 @dataclass
 class PriorTables:
-    """What :meth:`ConjugateDynamics.prepare` precomputes for a search."""
+    """What :meth:`ConjugateDynamics.prepare` precomputes for a search (views of P's weights, and two tables)."""
 
     prev_table: torch.Tensor  # ā_prev projected by the first GRU layer's input weights, + biases: [A', 3H]
     biases: list  # per GRU layer: b_ih with b_hh's r, z parts folded in [3H]
+    state_weight: torch.Tensor | None = None  # W_x of the first layer, transposed [L, 3H]
+    goal_weight: torch.Tensor | None = None  # W_g of the first layer, transposed [L, 3H] (None: P ignores the goal)
+    input_weights: list = field(default_factory=list)  # per layer k > 0: W_ih transposed [H, 3H] (index k - 1)
+    hidden_rz: list = field(default_factory=list)  # per layer: W_hh's r, z rows, transposed [H, 2H]
+    hidden_n: list = field(default_factory=list)  # per layer: W_hh's n rows, transposed [H, H]
+    hidden_n_bias: list = field(default_factory=list)  # per layer: b_hh's n part [H]
 
 
 class ConjugateDynamics(nn.Module):
@@ -349,68 +355,87 @@ class ConjugateDynamics(nn.Module):
 
     # planning kernels ------------------------------------------------------------------------------
     def prepare(self, prev_embeddings: torch.Tensor) -> PriorTables | None:
-        """The previous-action term of the first GRU layer for every row of ``prev_embeddings [A', L_a]``, and the biases.
+        """The previous-action term of the first GRU layer for every row of ``prev_embeddings [A', L_a]``, the biases
+        and the weight views the step uses.
 
         None when this module cannot be factorised (a subclass with another ``step``, another GRU).
         """
         if type(self).step is not ConjugateDynamics.step or type(self.gru) is not GRU or prev_embeddings.shape[-1] != self.action_dim:
             return None
         gru, size, latent = self.gru, self.hidden_size, self.latent_dim
-        biases = []
+        tables = PriorTables(None, [])
         for k in range(gru.num_layers):
-            _, _, b_ih, b_hh = gru.layer(k)
+            w_ih, w_hh, b_ih, b_hh = gru.layer(k)
             bias = b_ih.clone()
             bias[: 2 * size] += b_hh[: 2 * size]  # r, z see b_ih + b_hh only as a sum
-            biases.append(bias)
-        prev_table = torch.addmm(biases[0], prev_embeddings, gru.weight_ih_l0[:, latent : latent + self.action_dim].t())
-        return PriorTables(prev_table, biases)
+            tables.biases.append(bias)
+            if k > 0:
+                tables.input_weights.append(w_ih.t())
+            tables.hidden_rz.append(w_hh[: 2 * size].t())
+            tables.hidden_n.append(w_hh[2 * size :].t())
+            tables.hidden_n_bias.append(b_hh[2 * size :])
+        w_ih = gru.weight_ih_l0
+        tables.prev_table = torch.addmm(tables.biases[0], prev_embeddings, w_ih[:, latent : latent + self.action_dim].t())
+        tables.state_weight = w_ih[:, :latent].t()
+        tables.goal_weight = w_ih[:, latent + self.action_dim :].t() if self.use_goal else None
+        return tables
+
+    def goal_gates(self, tables: PriorTables, goal: torch.Tensor | None) -> torch.Tensor | None:
+        """The goal's term ``W_g x_g`` of the first GRU layer's gates, ``[..., 3H]`` (None without a goal input).
+
+        It does not change along a search: compute it once and pass it to :meth:`log_prior_step`.
+        """
+        return None if tables.goal_weight is None or goal is None else goal @ tables.goal_weight
 
     def log_prior_step(self, tables: PriorTables, state: torch.Tensor, prev_action: torch.Tensor, goal: torch.Tensor | None,
-                       hidden: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+                       hidden: torch.Tensor | None, goal_gates: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """``(log_softmax of P's logits [..., A], next hidden [..., layers, H])`` for integer ``prev_action [...]``.
 
         The same as :meth:`step` on ``g(prev_action)`` (no autograd): the input ``[x, ā_prev, x_g]`` is
         split as ``W_x x + W_a ā_prev + W_g x_g``; the action term is a lookup in ``tables`` and the
         goal term is computed once per goal (``goal`` broadcasts against ``state``: ``[..., 1 or n, L]``),
-        not once per beam. ``hidden`` may have the batch shape of ``state`` or broadcast to it (beams
-        that share their parent share its recurrent state: its ``W_hh h`` is computed once per parent).
+        not once per beam, or given as ``goal_gates`` (:meth:`goal_gates`). ``hidden`` may have the batch
+        shape of ``state`` or broadcast to it (beams that share their parent share its recurrent state:
+        its ``W_hh h`` is computed once per parent).
         """
-        gru = self.gru
-        latent, size = self.latent_dim, self.hidden_size
+        latent, size, layers = self.latent_dim, self.hidden_size, self.num_layers
         batch = state.shape[:-1]
-        flat = state.reshape(-1, latent)
-        w_ih = gru.weight_ih_l0
-        gates_in = tables.prev_table.index_select(0, prev_action.reshape(-1)).addmm_(flat, w_ih[:, :latent].t())
+        gates_in = tables.prev_table.index_select(0, prev_action.reshape(-1)).addmm_(state.reshape(-1, latent), tables.state_weight)
         if self.use_goal:
-            gates_in.view(*batch, 3 * size).add_(goal @ w_ih[:, latent + self.action_dim :].t())  # broadcast over the beams
+            if goal_gates is None:
+                goal_gates = self.goal_gates(tables, goal)
+            gates_in.view(*batch, 3 * size).add_(goal_gates)  # broadcast over the beams
         rows = gates_in.shape[0]
         shared = hidden is not None and hidden.shape[:-2] != batch
         if shared and torch.broadcast_shapes(hidden.shape[:-2], batch) != batch:
             raise ValueError(f"recurrent state of shape {tuple(hidden.shape)} does not broadcast to the beams {tuple(batch)}")
-        next_hidden = torch.empty(rows, gru.num_layers, size, device=state.device, dtype=state.dtype)
-        for k in range(gru.num_layers):
-            w_ih_k, w_hh, _, b_hh = gru.layer(k)
+        next_hidden = torch.empty(rows, layers, size, device=state.device, dtype=state.dtype)
+        for k in range(layers):
             if k > 0:
-                gates_in = torch.addmm(tables.biases[k], next_hidden[:, k - 1], w_ih_k.t())
+                gates_in = torch.addmm(tables.biases[k], next_hidden[:, k - 1], tables.input_weights[k - 1])
             rz = gates_in[:, : 2 * size]
             if hidden is None:
-                h = torch.zeros(rows, size, device=state.device, dtype=state.dtype)
-                h_n = b_hh[2 * size :].expand(rows, size).clone()
+                h = None
+                h_n = tables.hidden_n_bias[k].expand(rows, size).clone()
             elif shared:
                 parent = hidden[..., k, :]
-                gates_h = torch.mm(parent.reshape(-1, size), w_hh.t()).view(*parent.shape[:-1], 3 * size)
-                rz.view(*batch, 2 * size).add_(gates_h[..., : 2 * size])  # b_hh's r, z parts are in gates_in
-                h_n = (gates_h[..., 2 * size :] + b_hh[2 * size :]).expand(*batch, size).contiguous().view(rows, size)
+                flat = parent.reshape(-1, size)
+                rz.view(*batch, 2 * size).add_(torch.mm(flat, tables.hidden_rz[k]).view(*parent.shape[:-1], 2 * size))
+                h_n = torch.addmm(tables.hidden_n_bias[k], flat, tables.hidden_n[k]).view(*parent.shape[:-1], size)
+                h_n = h_n.expand(*batch, size).contiguous().view(rows, size)  # written in place below
                 h = parent.expand(*batch, size).reshape(rows, size)
             else:
                 h = hidden[..., k, :].reshape(-1, size)
-                rz.addmm_(h, w_hh[: 2 * size].t())
-                h_n = torch.addmm(b_hh[2 * size :], h, w_hh[2 * size :].t())
+                rz.addmm_(h, tables.hidden_rz[k])
+                h_n = torch.addmm(tables.hidden_n_bias[k], h, tables.hidden_n[k])
             rz.sigmoid_()
             n = h_n.mul_(rz[:, :size]).add_(gates_in[:, 2 * size :]).tanh_()  # tanh(W_in x + b_in + r (W_hn h + b_hn))
-            torch.lerp(n, h, rz[:, size:], out=next_hidden[:, k])  # (1 - z) n + z h
+            if h is None:  # n - z n
+                torch.addcmul(n, rz[:, size:], n, value=-1.0, out=next_hidden[:, k])
+            else:
+                torch.lerp(n, h, rz[:, size:], out=next_hidden[:, k])  # (1 - z) n + z h
         log_prior = torch.log_softmax(self.head(next_hidden[:, -1]), dim=-1).view(*batch, -1)
-        return log_prior, next_hidden.view(*batch, gru.num_layers, size)
+        return log_prior, next_hidden.view(*batch, layers, size)
 
 
 # T and P given as TensorDict modules --------------------------------------------------------------

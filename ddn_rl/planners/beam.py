@@ -213,8 +213,9 @@ class BeamPlanner(LatentMPCPlanner):
         cum = torch.zeros(q, 1, device=device, dtype=dtype)  # Σ log P of each beam
         parents, actions, states = [], [], []
         root_hidden = None
+        goal_gates = search.goal_gates(ctx, goal)
         for t in range(horizon):
-            log_prior, next_hidden = search.log_prior(ctx, state, prev, goal, hidden)
+            log_prior, next_hidden = search.log_prior(ctx, state, prev, goal, hidden, goal_gates)
             if t == 0 and next_hidden is not None:
                 root_hidden = next_hidden[:, 0]
             cand_actions, cand_log_prior = search.candidates(log_prior, k, self.expansion, start.generator)  # [q, n, k]

@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import logging
 import math
+import weakref
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -129,6 +130,10 @@ class SearchContext:
         return self.scratch.buffer(name, shape, like)
 
 
+def _versions(params) -> tuple:
+    return tuple((p._version, p.data_ptr(), p.device) for p in params)
+
+
 class LatentSearch:
     """Proposals, successors and scores of DDN's latent search (module docstring) for one model.
 
@@ -160,6 +165,7 @@ class LatentSearch:
             logger.info("prior_weight=%s is ignored in mode %r", prior_weight, self.mode)
             prior_weight = 0.0
         self.prior_weight = prior_weight
+        self._tables = None  # (what the weights were, (T's table, P's tables)): context()'s cache
 
     @property
     def num_actions(self) -> int:
@@ -256,21 +262,45 @@ class LatentSearch:
         """Precompute what does not depend on the queries: the action terms of T's and P's first layers.
 
         Each comes from the module that owns the layout (``T.action_table``, ``P.prepare``); a module
-        without those methods, or that returns None, is planned with its plain calls.
+        without those methods, or that returns None, is planned with its plain calls. The tables are
+        kept (without autograd) until the model's parameters change: other tensors, new values written in
+        place (an optimizer step, ``load_state_dict``; their version counters) or another device. Writes
+        through ``param.data``, which bypass the version counters, are not seen: call
+        :meth:`clear_cache` after those. Each call returns fresh scratch memory.
         """
+        params = list(self.ddn.parameters())
+        cached = self._tables
+        if cached is not None:
+            refs, versions, tables = cached
+            if len(refs) == len(params) and all(r() is p for r, p in zip(refs, params)) and versions == _versions(params):
+                return SearchContext(*tables)
         ddn = self.ddn
-        embeddings = ddn.embed(torch.arange(ddn.num_actions + 1, device=self.device))  # g of every action and the start token
-        fd, cd = ddn.forward_dynamics, ddn.conjugate_dynamics
-        table = fd.action_table(embeddings) if self.uses_dynamics and hasattr(fd, "action_table") else None
-        prior = cd.prepare(embeddings) if self.uses_prior and hasattr(cd, "prepare") else None
+        with torch.no_grad():
+            embeddings = ddn.embed(torch.arange(ddn.num_actions + 1, device=self.device))  # g of every action and the start token
+            fd, cd = ddn.forward_dynamics, ddn.conjugate_dynamics
+            table = fd.action_table(embeddings) if self.uses_dynamics and hasattr(fd, "action_table") else None
+            prior = cd.prepare(embeddings) if self.uses_prior and hasattr(cd, "prepare") else None
+        self._tables = ([weakref.ref(p) for p in params], _versions(params), (table, prior))
         return SearchContext(table, prior)
 
-    def log_prior(self, ctx: SearchContext, state, prev_action, goal, hidden):
+    def clear_cache(self) -> None:
+        """Forget the tables :meth:`context` keeps (needed only after writes through ``param.data``)."""
+        self._tables = None
+
+    def goal_gates(self, ctx: SearchContext, goal: torch.Tensor):
+        """P's goal term for :meth:`log_prior` (``P.goal_gates``), computed once per search; None if P has none."""
+        cd = self.ddn.conjugate_dynamics
+        if not self.uses_prior or ctx.prior_tables is None or not hasattr(cd, "goal_gates"):
+            return None
+        return cd.goal_gates(ctx.prior_tables, goal)
+
+    def log_prior(self, ctx: SearchContext, state, prev_action, goal, hidden, goal_gates=None):
         """``log P(· | state, prev_action, goal)`` ``[..., A]`` and P's next recurrent state.
 
         ``state [..., L]``, ``prev_action [...]``, ``goal`` broadcastable to ``state``, ``hidden``
         ``[..., layers, H]`` broadcastable to ``state``'s batch shape (beams sharing their parent's) or
-        None (zeros). ``no_p``: the uniform ``-log A`` and no recurrent state.
+        None (zeros); ``goal_gates``: :meth:`goal_gates` of ``goal`` (optional). ``no_p``: the uniform
+        ``-log A`` and no recurrent state.
         """
         if not self.uses_prior:
             shape = (*state.shape[:-1], self.num_actions)
@@ -288,7 +318,10 @@ class LatentSearch:
         if ctx.prior_tables is None:  # P's plain call
             logits, next_hidden = self.ddn.propose(state, prev_action, goal.expand_as(state), hidden)
             return torch.log_softmax(logits, dim=-1), next_hidden
-        return self.ddn.conjugate_dynamics.log_prior_step(ctx.prior_tables, state, prev_action, goal, hidden)
+        cd = self.ddn.conjugate_dynamics
+        if goal_gates is None:
+            return cd.log_prior_step(ctx.prior_tables, state, prev_action, goal, hidden)
+        return cd.log_prior_step(ctx.prior_tables, state, prev_action, goal, hidden, goal_gates=goal_gates)
 
     def candidates(self, log_prior: torch.Tensor, k: int, expansion: str = "topk", generator: torch.Generator | None = None):
         """The ``k`` actions each node expands, ``(actions [..., k], their log P [..., k])``.
