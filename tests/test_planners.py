@@ -87,6 +87,91 @@ def test_likelihood_score_equals_exhaustive_search(cls, goal_term):
     assert planner.search.distance_weight(T - 1, T) == 0.5 / 0.25
 
 
+def reference_beam(ddn, td, horizon, width, k, prior_weight, weights):
+    """Beam search with plain ddn.propose / ddn.transition on every child; ``weights[t]`` is w after t + 1 actions."""
+    with torch.no_grad():
+        x0, goal = ddn.encode(td["observation"]), ddn.encode(td["goal_observation"])
+        plans = []
+        for i in range(td.shape[0]):
+            beams = [((), x0[i], None, 0.0)]  # (actions, state, P's hidden, Σ log P)
+            for t in range(horizon):
+                children = []
+                for actions, x, hidden, cum in beams:
+                    prev = torch.tensor([actions[-1] if actions else ddn.start_token])
+                    logits, nxt = ddn.propose(x[None], prev, goal[i : i + 1], hidden)
+                    log_p = torch.log_softmax(logits, -1)[0]
+                    for a in log_p.topk(k).indices.tolist():
+                        child = ddn.transition(x[None], torch.tensor([a]))[0]
+                        c = cum + float(log_p[a])
+                        score = -weights[t] * float((child - goal[i]).pow(2).sum()) + prior_weight * c
+                        children.append((score, (*actions, a), child, nxt, c))
+                children.sort(key=lambda c: -c[0])
+                beams = [c[1:] for c in children[:width]]
+            plans.append([c[0] for c in beams])
+    return torch.tensor(plans)
+
+
+@pytest.mark.parametrize("goal_term", ["every", "final"])
+def test_pruned_likelihood_beam_equals_a_plain_beam_search(goal_term):
+    """With goal_term="final" the partial plans are ranked by λ Σ log P alone and T steps only the survivors."""
+    ddn, td = make_ddn(num_actions=7, residual=True), queries(5)
+    with torch.no_grad():
+        ddn.goal_variance[:4] = torch.tensor([0.25, 2.0, 4.0, 8.0])
+    planner = BeamPlanner(ddn, 4, beam_width=3, expand_k=2, prior_weight=1.0, score="likelihood", goal_term=goal_term, workers=1)
+    weights = [planner.search.distance_weight(t, 4) for t in range(4)]
+    assert (weights[0] == 0.0) == (goal_term == "final")
+    stepped = []
+    successors = ddn.forward_dynamics.successors
+    goal_offsets = ddn.forward_dynamics.goal_offsets
+    ddn.forward_dynamics.successors = lambda table, x, a, *rest: stepped.append(a.numel()) or successors(table, x, a, *rest)
+    ddn.forward_dynamics.goal_offsets = lambda table, x, a, *rest: stepped.append(a.numel()) or goal_offsets(table, x, a, *rest)
+    out = planner.plan(td.clone())
+    assert torch.equal(out["plans"], reference_beam(ddn, td, 4, 3, 2, 1.0, weights))
+    # T's work, 5 queries expanding 2 actions per beam (1, 2, 3, 3 beams): every child, or with "final" only
+    # the (at most 3) survivors of each query before the last step
+    assert stepped == ([5 * 2, 5 * 3, 5 * 3, 5 * 3 * 2] if goal_term == "final" else [5 * 2, 5 * 2 * 2, 5 * 3 * 2, 5 * 3 * 2])
+
+
+def test_distance_beam_equals_a_plain_beam_search():
+    ddn, td = make_ddn(num_actions=7), queries(5)
+    out = BeamPlanner(ddn, 3, beam_width=4, expand_k=3).plan(td.clone())
+    assert torch.equal(out["plans"], reference_beam(ddn, td, 3, 4, 3, 0.0, [1.0] * 3))
+
+
+def test_small_searches_run_on_one_intra_op_thread_and_batches_feed_every_worker():
+    ddn, td = make_ddn(num_actions=7), queries(8)
+    planner = BeamPlanner(ddn, 3, beam_width=4, workers=2)
+    seen = []
+    block = planner._search_block
+    planner._search_block = lambda ctx, start, horizon: seen.append((start.state.shape[0], torch.get_num_threads())) or block(ctx, start, horizon)
+    threads = torch.get_num_threads()
+    out = planner.plan(td[:1].clone())
+    assert seen == [(1, 1)] and torch.get_num_threads() == threads  # one block: one intra-op thread, then restored
+    seen.clear()
+    together = planner.plan(td.clone())
+    assert sorted(seen) == [(4, 1), (4, 1)]  # 8 queries, 2 workers: 2 blocks, side by side
+    assert torch.equal(together["plan"][:1], out["plan"])
+    sequential = BeamPlanner(ddn, 3, beam_width=4, workers=1)  # workers=1: torch's own intra-op threads
+    block = sequential._search_block
+    sequential._search_block = lambda ctx, start, horizon: seen.append(torch.get_num_threads()) or block(ctx, start, horizon)
+    seen.clear()
+    sequential.plan(td[:1].clone())
+    assert seen == [threads]
+
+
+def test_max_candidates_bounds_the_blocks_without_changing_the_plans():
+    ddn, td = make_ddn(num_actions=7), queries(9)
+    planner = BeamPlanner(ddn, 3, beam_width=5, expand_k=4, chunk_size=8, max_candidates=45)
+    assert planner.block_size(torch.device("cpu"), 9) == 2  # 45 // (5 · 4) queries per block
+    assert BeamPlanner(ddn, 3, beam_width=5, expand_k=4, max_candidates=7).block_size(torch.device("cpu"), 9) == 1  # at least one
+    assert BeamPlanner(ddn, 3, beam_width=5, chunk_size=None, max_candidates=None).block_size(torch.device("cpu"), 9) == 9
+    assert BeamPlanner(make_ddn(num_actions=105), 3, beam_width=80).block_size(torch.device("cpu"), 1024) == 2  # CPU_MAX_CANDIDATES // 80²
+    whole = BeamPlanner(ddn, 3, beam_width=5, expand_k=4, chunk_size=None, max_candidates=None).plan(td.clone())
+    assert torch.equal(planner.plan(td.clone())["plans"], whole["plans"])
+    with pytest.raises(PlanningInputError, match="max_candidates must be an integer >= 1"):
+        BeamPlanner(ddn, 3, max_candidates=0)
+
+
 def test_calibrated_goal_variance_is_t_s_error_to_the_goal_and_travels_with_the_weights():
     from ddn_rl.planners.calibration import calibrate_goal_variance
 
@@ -231,6 +316,36 @@ def test_a_users_own_t_and_p_plug_into_the_planners(score):
         assert torch.allclose(out["plan_states"], ref["plan_states"], atol=1e-5)
 
 
+def test_search_tables_are_kept_until_the_weights_change():
+    ddn, td = make_ddn(num_actions=7), queries(4)
+    planner = BeamPlanner(ddn, T, beam_width=4)
+    search = planner.search
+    first, again = search.context(), search.context()
+    assert first.dynamics_table is again.dynamics_table and first.prior_tables is again.prior_tables  # kept
+    assert first.scratch is not again.scratch  # fresh scratch memory for every search
+    assert not first.dynamics_table.requires_grad
+    before = planner.plan(td.clone())["plans"]
+
+    def fresh():
+        return BeamPlanner(ddn, T, beam_width=4).plan(td.clone())["plans"]
+
+    optimizer = torch.optim.SGD(ddn.parameters(), lr=5.0)  # an optimizer step writes in place
+    ddn.embed(torch.arange(7)).pow(2).sum().backward()
+    optimizer.step()
+    assert search.context().dynamics_table is not first.dynamics_table
+    after = planner.plan(td.clone())["plans"]
+    assert torch.equal(after, fresh()) and not torch.equal(after, before)
+    other = make_ddn(seed=4, num_actions=7)
+    ddn.load_state_dict(other.state_dict())  # in place too
+    assert torch.equal(planner.plan(td.clone())["plans"], fresh())
+    ddn.forward_dynamics = other.forward_dynamics  # another module
+    assert torch.equal(planner.plan(td.clone())["plans"], fresh())
+    with torch.no_grad():  # writes through .data bypass the version counters: clear_cache()
+        ddn.conjugate_dynamics.head.weight.data.mul_(-1.0)
+    search.clear_cache()
+    assert torch.equal(planner.plan(td.clone())["plans"], fresh())
+
+
 def test_scratch_memory_gives_the_same_successors_and_scores():
     ddn = make_ddn(forward_layers=3)
     search = LatentSearch(ddn)
@@ -364,6 +479,12 @@ def test_sampled_expansion():
     assert torch.equal(first["plans"], again["plans"])
     plans = first["plans"].reshape(-1, T)
     assert len(set(map(tuple, plans.tolist()))) == plans.shape[0]  # no plan twice
+    # each block draws from its own generator, seeded in block order: the threads do not change the draws
+    runs = []
+    for workers in (1, 3, 3):
+        torch.manual_seed(1)
+        runs.append(BeamPlanner(ddn, T, beam_width=4, expand_k=3, expansion="sample", chunk_size=1, workers=workers).plan(td.clone())["plans"])
+    assert torch.equal(runs[0], runs[1]) and torch.equal(runs[1], runs[2])
 
 
 def test_queue_planner_paper_defaults_and_epsilon():

@@ -44,12 +44,17 @@ from ddn_rl.modules.dynamics import ScratchMemory
 from ddn_rl.planners.base import LatentMPCPlanner, intra_op_threads
 from ddn_rl.planners.search import PlanningInputError, SearchStart, positive_int
 
-__all__ = ["BeamPlanner", "CPU_CHUNK_SIZE", "CUDA_CHUNK_SIZE"]
+__all__ = ["BeamPlanner", "CPU_CHUNK_SIZE", "CUDA_CHUNK_SIZE", "CPU_MAX_CANDIDATES", "CUDA_MAX_CANDIDATES"]
 
 #: queries per block on CPU: 16-64 measured alike on a 2-core Xeon (benchmarks/plan.py), 32 best
 CPU_CHUNK_SIZE = 32
 #: queries per block on CUDA (about 200 MB of candidate states per block at η = k = 20, L = 128)
 CUDA_CHUNK_SIZE = 1024
+#: children a block may hold on CPU (η · k each query): bounds the scratch memory (about 1.5 KB a child at
+#: L = 128), so wide beams search fewer queries per block (beam 80: 2) instead of growing it
+CPU_MAX_CANDIDATES = 16_384
+#: the same on CUDA (a block of 1,024 queries at η = k = 20 holds 409,600)
+CUDA_MAX_CANDIDATES = 1 << 19
 
 
 class BeamPlanner(LatentMPCPlanner):
@@ -70,9 +75,13 @@ class BeamPlanner(LatentMPCPlanner):
         chunk_size: queries searched together; ``None``: all at once; ``"auto"`` (default):
             :data:`CPU_CHUNK_SIZE` on CPU (measured best here, in cache), :data:`CUDA_CHUNK_SIZE`
             on CUDA (enough work per kernel; not measured: no GPU was available).
+        max_candidates: the most children a block holds (``η · k`` per query), which bounds the scratch
+            memory; blocks are cut to fit (at least one query). ``"auto"`` (default):
+            :data:`CPU_MAX_CANDIDATES` on CPU, :data:`CUDA_MAX_CANDIDATES` on CUDA; ``None``: no bound.
         workers: CPU threads that search blocks of queries side by side, each with one intra-op
             thread (default: ``torch.get_num_threads()``; 1 = one block after the other, with
-            torch's intra-op threads). Not used on CUDA.
+            torch's intra-op threads). Batches of at least ``2 · workers`` queries are cut so that every
+            worker gets a block; a search that is one block runs on one intra-op thread. Not used on CUDA.
         action_key: where ``forward`` writes the action.
     """
 
@@ -88,24 +97,63 @@ class BeamPlanner(LatentMPCPlanner):
         score: str = "distance",
         goal_term: str = "every",
         chunk_size: int | str | None = "auto",
+        max_candidates: int | str | None = "auto",
         workers: int | None = None,
         action_key="action",
     ):
         super().__init__(ddn, horizon, beam_width, expand_k, prior_weight, expansion, mode, score, goal_term, action_key)
-        if chunk_size is not None and chunk_size != "auto":
-            try:
-                chunk_size = positive_int("chunk_size", chunk_size)
-            except PlanningInputError:
-                raise PlanningInputError(f'chunk_size must be an integer >= 1, "auto" or None, got {chunk_size!r}') from None
-        self.chunk_size = chunk_size
+        self.chunk_size = self._size_or_auto("chunk_size", chunk_size)
+        self.max_candidates = self._size_or_auto("max_candidates", max_candidates)
         self.workers = None if workers is None else positive_int("workers", workers)
+
+    @staticmethod
+    def _size_or_auto(name: str, value):
+        if value is None or value == "auto":
+            return value
+        try:
+            return positive_int(name, value)
+        except PlanningInputError:
+            raise PlanningInputError(f'{name} must be an integer >= 1, "auto" or None, got {value!r}') from None
+
+    def block_size(self, device: torch.device, queries: int) -> int:
+        """Queries per block: ``chunk_size``, cut so that a block holds at most ``max_candidates`` children."""
+        cuda = device.type == "cuda"
+        step = self.chunk_size
+        if step == "auto":
+            step = CUDA_CHUNK_SIZE if cuda else CPU_CHUNK_SIZE
+        step = max(queries, 1) if step is None else step
+        cap = self.max_candidates
+        if cap == "auto":
+            cap = CUDA_MAX_CANDIDATES if cuda else CPU_MAX_CANDIDATES
+        if cap is not None:
+            step = min(step, max(1, cap // (self.beam_width * self.num_expanded)))
+        return step
+
+    def _workers(self) -> int:
+        return self.workers if self.workers is not None else torch.get_num_threads()
+
+    def _blocks(self, device: torch.device, queries: int) -> int:
+        """Queries per block: :meth:`block_size`, cut so that every CPU worker gets a block (of at least 2 queries)."""
+        step = self.block_size(device, queries)
+        workers = self._workers()
+        if device.type == "cpu" and workers > 1 and queries >= 2 * workers:
+            step = min(step, -(-queries // workers))
+        return step
+
+    def _plan_threads(self, queries: int) -> int | None:
+        """One intra-op thread for a search that is one CPU block (with ``workers`` other than 1).
+
+        Its ops are small: splitting them over threads gains little, and on a shared machine a 2-thread
+        op waits for a descheduled thread (measured: one query in 380 ms with 2 threads, 3 ms with 1).
+        """
+        device = self.search.device
+        if device.type != "cpu" or self.workers == 1 or queries > self._blocks(device, queries):
+            return None
+        return 1
 
     def _search(self, start: SearchStart, horizon: int) -> dict:
         n = start.state.shape[0]
-        step = self.chunk_size
-        if step == "auto":
-            step = CUDA_CHUNK_SIZE if start.state.device.type == "cuda" else CPU_CHUNK_SIZE
-        step = max(n, 1) if step is None else step
+        step = self._blocks(start.state.device, n)
         ctx = self.search.context()
         blocks = [
             SearchStart(
@@ -117,7 +165,13 @@ class BeamPlanner(LatentMPCPlanner):
             )
             for i in range(0, n, step)
         ]
-        workers = self.workers if self.workers is not None else torch.get_num_threads()
+        if self.expansion == "sample" and self.search.uses_prior:
+            # each block draws from its own generator, seeded in block order from torch's: reproducible
+            # under torch.manual_seed whichever thread searches which block when
+            device = start.state.device
+            for block, seed in zip(blocks, torch.randint(2**62, (len(blocks),)).tolist()):
+                block.generator = torch.Generator(device).manual_seed(seed)
+        workers = self._workers()
         if len(blocks) > 1 and workers > 1 and start.state.device.type == "cpu":
             parts = self._search_blocks_in_threads(ctx, blocks, horizon, min(workers, len(blocks)))
         else:
@@ -159,21 +213,18 @@ class BeamPlanner(LatentMPCPlanner):
         cum = torch.zeros(q, 1, device=device, dtype=dtype)  # Σ log P of each beam
         parents, actions, states = [], [], []
         root_hidden = None
+        goal_gates = search.goal_gates(ctx, goal)
         for t in range(horizon):
-            log_prior, next_hidden = search.log_prior(ctx, state, prev, goal, hidden)
+            log_prior, next_hidden = search.log_prior(ctx, state, prev, goal, hidden, goal_gates)
             if t == 0 and next_hidden is not None:
                 root_hidden = next_hidden[:, 0]
-            cand_actions, cand_log_prior = search.candidates(log_prior, k, self.expansion)  # [q, n, k]
+            cand_actions, cand_log_prior = search.candidates(log_prior, k, self.expansion, start.generator)  # [q, n, k]
             cand_cum = cum[:, :, None] + cand_log_prior
-            # [q, n, k, L] in scratch memory (the successors, or their offsets to the goal), [q, n, k]
-            cand_values, scores, goal_relative = search.expand(
-                ctx, state, cand_actions, goal[:, :, None], cand_cum, search.distance_weight(t, horizon)
-            )
-            best, index = scores.reshape(q, -1).topk(min(self.beam_width, scores[0].numel()), dim=1)  # best first
+            width = min(self.beam_width, cand_actions[0].numel())
+            best, index, state = search.select(
+                ctx, state, cand_actions, goal, cand_cum, search.distance_weight(t, horizon), width
+            )  # best first
             parent = torch.div(index, cand_actions.shape[-1], rounding_mode="floor")
-            state = cand_values.reshape(q, -1, latent)[rows, index]
-            if goal_relative:
-                state += goal
             prev = cand_actions.reshape(q, -1)[rows, index]
             cum = cand_cum.reshape(q, -1)[rows, index]
             if next_hidden is not None:  # one parent (the root): its state broadcasts over the children

@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import logging
 import math
+import weakref
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -108,6 +109,7 @@ class SearchStart:
     prev_action: torch.Tensor  # [N] int64
     hidden: torch.Tensor | None  # P's recurrent state [N, layers, H] (None: zeros / no P)
     batch_shape: torch.Size  # the queries' batch shape (N = its product)
+    generator: torch.Generator | None = None  # the draws of expansion="sample" (None: torch's global generator)
 
 
 @dataclass
@@ -126,6 +128,10 @@ class SearchContext:
     def buffer(self, name: str, shape: tuple, like: torch.Tensor) -> torch.Tensor:
         """A scratch tensor of ``shape`` (contents undefined), reused by later calls with the same name."""
         return self.scratch.buffer(name, shape, like)
+
+
+def _versions(params) -> tuple:
+    return tuple((p._version, p.data_ptr(), p.device) for p in params)
 
 
 class LatentSearch:
@@ -159,6 +165,7 @@ class LatentSearch:
             logger.info("prior_weight=%s is ignored in mode %r", prior_weight, self.mode)
             prior_weight = 0.0
         self.prior_weight = prior_weight
+        self._tables = None  # (what the weights were, (T's table, P's tables)): context()'s cache
 
     @property
     def num_actions(self) -> int:
@@ -255,21 +262,45 @@ class LatentSearch:
         """Precompute what does not depend on the queries: the action terms of T's and P's first layers.
 
         Each comes from the module that owns the layout (``T.action_table``, ``P.prepare``); a module
-        without those methods, or that returns None, is planned with its plain calls.
+        without those methods, or that returns None, is planned with its plain calls. The tables are
+        kept (without autograd) until the model's parameters change: other tensors, new values written in
+        place (an optimizer step, ``load_state_dict``; their version counters) or another device. Writes
+        through ``param.data``, which bypass the version counters, are not seen: call
+        :meth:`clear_cache` after those. Each call returns fresh scratch memory.
         """
+        params = list(self.ddn.parameters())
+        cached = self._tables
+        if cached is not None:
+            refs, versions, tables = cached
+            if len(refs) == len(params) and all(r() is p for r, p in zip(refs, params)) and versions == _versions(params):
+                return SearchContext(*tables)
         ddn = self.ddn
-        embeddings = ddn.embed(torch.arange(ddn.num_actions + 1, device=self.device))  # g of every action and the start token
-        fd, cd = ddn.forward_dynamics, ddn.conjugate_dynamics
-        table = fd.action_table(embeddings) if self.uses_dynamics and hasattr(fd, "action_table") else None
-        prior = cd.prepare(embeddings) if self.uses_prior and hasattr(cd, "prepare") else None
+        with torch.no_grad():
+            embeddings = ddn.embed(torch.arange(ddn.num_actions + 1, device=self.device))  # g of every action and the start token
+            fd, cd = ddn.forward_dynamics, ddn.conjugate_dynamics
+            table = fd.action_table(embeddings) if self.uses_dynamics and hasattr(fd, "action_table") else None
+            prior = cd.prepare(embeddings) if self.uses_prior and hasattr(cd, "prepare") else None
+        self._tables = ([weakref.ref(p) for p in params], _versions(params), (table, prior))
         return SearchContext(table, prior)
 
-    def log_prior(self, ctx: SearchContext, state, prev_action, goal, hidden):
+    def clear_cache(self) -> None:
+        """Forget the tables :meth:`context` keeps (needed only after writes through ``param.data``)."""
+        self._tables = None
+
+    def goal_gates(self, ctx: SearchContext, goal: torch.Tensor):
+        """P's goal term for :meth:`log_prior` (``P.goal_gates``), computed once per search; None if P has none."""
+        cd = self.ddn.conjugate_dynamics
+        if not self.uses_prior or ctx.prior_tables is None or not hasattr(cd, "goal_gates"):
+            return None
+        return cd.goal_gates(ctx.prior_tables, goal)
+
+    def log_prior(self, ctx: SearchContext, state, prev_action, goal, hidden, goal_gates=None):
         """``log P(· | state, prev_action, goal)`` ``[..., A]`` and P's next recurrent state.
 
         ``state [..., L]``, ``prev_action [...]``, ``goal`` broadcastable to ``state``, ``hidden``
         ``[..., layers, H]`` broadcastable to ``state``'s batch shape (beams sharing their parent's) or
-        None (zeros). ``no_p``: the uniform ``-log A`` and no recurrent state.
+        None (zeros); ``goal_gates``: :meth:`goal_gates` of ``goal`` (optional). ``no_p``: the uniform
+        ``-log A`` and no recurrent state.
         """
         if not self.uses_prior:
             shape = (*state.shape[:-1], self.num_actions)
@@ -287,13 +318,16 @@ class LatentSearch:
         if ctx.prior_tables is None:  # P's plain call
             logits, next_hidden = self.ddn.propose(state, prev_action, goal.expand_as(state), hidden)
             return torch.log_softmax(logits, dim=-1), next_hidden
-        return self.ddn.conjugate_dynamics.log_prior_step(ctx.prior_tables, state, prev_action, goal, hidden)
+        cd = self.ddn.conjugate_dynamics
+        if goal_gates is None:
+            return cd.log_prior_step(ctx.prior_tables, state, prev_action, goal, hidden)
+        return cd.log_prior_step(ctx.prior_tables, state, prev_action, goal, hidden, goal_gates=goal_gates)
 
-    def candidates(self, log_prior: torch.Tensor, k: int, expansion: str = "topk"):
+    def candidates(self, log_prior: torch.Tensor, k: int, expansion: str = "topk", generator: torch.Generator | None = None):
         """The ``k`` actions each node expands, ``(actions [..., k], their log P [..., k])``.
 
         ``no_p`` or ``k >= A``: every action. ``topk``: P's ``k`` most likely. ``sample``: ``k``
-        distinct actions drawn from P (Gumbel top-k, without replacement).
+        distinct actions drawn from P (Gumbel top-k, without replacement), with ``generator``.
         """
         num = self.num_actions
         if not self.uses_prior or k >= num:
@@ -301,7 +335,7 @@ class LatentSearch:
             return actions, log_prior
         keys = log_prior
         if expansion == "sample":
-            uniform = torch.rand_like(log_prior).clamp_(1e-20, 1.0)
+            uniform = torch.rand(log_prior.shape, device=log_prior.device, dtype=log_prior.dtype, generator=generator).clamp_(1e-20, 1.0)
             keys = log_prior - torch.log(-torch.log(uniform))
         actions = keys.topk(k, dim=-1, sorted=False).indices  # their order does not matter
         return actions, log_prior.gather(-1, actions)
@@ -339,6 +373,35 @@ class LatentSearch:
             return values, self.score(values, goal, cum_log_prior, ctx, distance_weight), False
         sq = torch.linalg.vector_norm(values, dim=-1).square_()
         return values, plan_score(sq, cum_log_prior, distance_weight, self.prior_weight, inplace=True), True
+
+    def select(self, ctx: SearchContext, state: torch.Tensor, actions: torch.Tensor, goal: torch.Tensor,
+               cum_log_prior: torch.Tensor, distance_weight: float, width: int) -> tuple:
+        """The ``width`` best children of each query's beams: ``(scores [q, width] best first, index [q, width], states [q, width, L])``.
+
+        ``state [q, n, L]`` are the beams, ``actions [q, n, k]`` the actions they expand with ``Σ log P``
+        ``cum_log_prior [q, n, k]``, ``goal [q, 1, L]``; ``index`` points into the ``n · k`` children and
+        ``states`` are the chosen children's. The children are ranked by :meth:`score` with ``distance_weight``:
+        ``no_t``: by ``Σ log P``, the states stay the parents'; ``distance_weight == 0`` (the likelihood
+        score's partial plans with ``goal_term="final"``): by ``λ Σ log P``, which does not depend on the
+        children's states, so T steps only the ``width`` survivors; otherwise T steps and scores every
+        child (:meth:`expand`).
+        """
+        q, n, k = actions.shape
+        rows = torch.arange(q, device=state.device)[:, None]
+        if not self.uses_dynamics:
+            best, index = cum_log_prior.reshape(q, -1).topk(width, dim=1)
+            return best, index, state[rows, torch.div(index, k, rounding_mode="floor")]
+        if distance_weight == 0.0:
+            best, index = plan_score(cum_log_prior, cum_log_prior, 0.0, self.prior_weight).reshape(q, -1).topk(width, dim=1)
+            parents = state[rows, torch.div(index, k, rounding_mode="floor")]
+            chosen = actions.reshape(q, -1)[rows, index]
+            return best, index, self.successors(ctx, parents, chosen[..., None])[..., 0, :]
+        values, scores, relative = self.expand(ctx, state, actions, goal[:, :, None], cum_log_prior, distance_weight)
+        best, index = scores.reshape(q, -1).topk(width, dim=1)
+        states = values.reshape(q, -1, values.shape[-1])[rows, index]
+        if relative:
+            states += goal
+        return best, index, states
 
     def score(self, state: torch.Tensor, goal: torch.Tensor, cum_log_prior: torch.Tensor, ctx: SearchContext | None = None,
               distance_weight: float = 1.0) -> torch.Tensor:
