@@ -36,10 +36,11 @@ def model_config(name: str, overrides: Mapping[str, Any] | None = None, config_d
 def make_splits(data_cfg: Mapping[str, Any], horizon: int, batch_size: int, cache_root=None, progress: bool = True,
                 splits=("train", "val", "test")) -> dict:
     """The curated splits of one horizon (curated into the cache on first use)."""
-    from ddn_rl.data.curation import CurationConfig
+    from ddn_rl.data.curation import NON_CURATION_KEYS, CurationConfig
+    from ddn_rl.utils.config import build_config
     from ddn_rl.data.dataset import CrossTaskPlanning
 
-    curation = CurationConfig.from_mapping(data_cfg)
+    curation = build_config(CurationConfig, data_cfg, "data", ignore=NON_CURATION_KEYS)
     return {
         split: CrossTaskPlanning(split, horizon=horizon, config=curation, root=cache_root, batch_size=batch_size, progress=progress)
         for split in splits

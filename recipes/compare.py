@@ -312,7 +312,8 @@ def describe_data(data: Mapping) -> dict:
 
 def describe_comparison(cfg: DictConfig, records: list[dict], confidence: float) -> dict:
     """The protocol, the tables' interval method and the metric variants (tables.md and results.json)."""
-    from ddn_rl.data.curation import CurationConfig, describe_protocol
+    from ddn_rl.data.curation import NON_CURATION_KEYS, CurationConfig, describe_protocol
+    from ddn_rl.utils.config import build_config
     from ddn_rl.evaluation.report import describe_evaluation
     from ddn_rl.metrics.bootstrap import INTERVAL_METHODS
 
@@ -329,7 +330,7 @@ def describe_comparison(cfg: DictConfig, records: list[dict], confidence: float)
         "num_windows": (per_run.get("interval") or {}).get("num_windows"),
         "per_run": per_run.get("interval"),
     }
-    return describe_evaluation(describe_protocol(CurationConfig.from_mapping(cfg.data)), interval, per_run.get("metric_variants"))
+    return describe_evaluation(describe_protocol(build_config(CurationConfig, cfg.data, "data", ignore=NON_CURATION_KEYS)), interval, per_run.get("metric_variants"))
 
 
 #: the tables' names on the dashboard and their bar plots (``<name>.png`` in the run directory), and the

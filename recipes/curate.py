@@ -31,10 +31,11 @@ log = logging.getLogger("curate")
 
 def make_dataset(cfg: DictConfig):
     """The train split of the curated windows (curating all splits first if the cache is cold)."""
-    from ddn_rl.data.curation import CurationConfig
+    from ddn_rl.data.curation import NON_CURATION_KEYS, CurationConfig
+    from ddn_rl.utils.config import build_config
     from ddn_rl.data.dataset import CrossTaskPlanning
 
-    config = CurationConfig.from_mapping(cfg.data)
+    config = build_config(CurationConfig, cfg.data, "data", ignore=NON_CURATION_KEYS)
     return CrossTaskPlanning("train", horizon=cfg.horizon, config=config, root=cfg.data.get("cache_root"),
                              progress=bool(cfg.get("progress", True)))
 
@@ -44,10 +45,11 @@ def run(cfg: DictConfig) -> None:
 
     t0 = time.perf_counter()
     if cfg.get("count_only", False):
-        from ddn_rl.data.curation import CurationConfig, count_windows
+        from ddn_rl.data.curation import NON_CURATION_KEYS, CurationConfig, count_windows
         from ddn_rl.data.releases import load_release
+        from ddn_rl.utils.config import build_config
 
-        config = CurationConfig.from_mapping(cfg.data)
+        config = build_config(CurationConfig, cfg.data, "data", ignore=NON_CURATION_KEYS)
         counts = count_windows(load_release(config), config, int(cfg.horizon))
         print("windows (annotations only, every video counted as having features): "
               + ", ".join(f"{k}={v}" for k, v in counts.items()) + f" (T={cfg.horizon})")

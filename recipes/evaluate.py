@@ -76,7 +76,8 @@ def training_run_config(checkpoint: Path):
 
 
 def make_test_data(cfg: DictConfig, checkpoint: Path, payload):
-    from ddn_rl.data.curation import CurationConfig
+    from ddn_rl.data.curation import NON_CURATION_KEYS, CurationConfig
+    from ddn_rl.utils.config import build_config
     from ddn_rl.data.dataset import CrossTaskPlanning
 
     data_cfg, horizon = cfg.data, int(cfg.horizon)
@@ -97,7 +98,7 @@ def make_test_data(cfg: DictConfig, checkpoint: Path, payload):
         cache_root = cfg.data.get("cache_root")
     if payload["system"]["horizon"] != horizon:
         raise ValueError(f"horizon: the checkpoint plans {payload['system']['horizon']} steps but the data are for {horizon}")
-    curation = CurationConfig.from_mapping({**OmegaConf.to_container(data_cfg, resolve=True), "cache_root": cache_root})
+    curation = build_config(CurationConfig, {**OmegaConf.to_container(data_cfg, resolve=True), "cache_root": cache_root}, "data", ignore=NON_CURATION_KEYS)
     root = hydra.utils.to_absolute_path(cache_root) if cache_root else None
     data = CrossTaskPlanning(cfg.split, horizon=horizon, config=curation, root=root, batch_size=int(cfg.batch_size))
     data.curation_config = curation  # what results.json records as the data actually used

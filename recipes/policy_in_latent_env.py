@@ -40,10 +40,11 @@ log = logging.getLogger("policy_in_latent_env")
 # ---- factories ----------------------------------------------------------------------------------------
 def make_data(cfg: DictConfig):
     """The train split (the env's reset queries), the validation split (a DDN trained here) and the test split."""
-    from ddn_rl.data.curation import CurationConfig
+    from ddn_rl.data.curation import NON_CURATION_KEYS, CurationConfig
+    from ddn_rl.utils.config import build_config
     from ddn_rl.data.dataset import CrossTaskPlanning
 
-    curation = CurationConfig.from_mapping(cfg.data)
+    curation = build_config(CurationConfig, cfg.data, "data", ignore=NON_CURATION_KEYS)
     root = cfg.data.get("cache_root")
     root = hydra.utils.to_absolute_path(root) if root else None
     splits = {}

@@ -48,7 +48,8 @@ def mapping_of(cfg: DictConfig, key: str, shape: str) -> dict:
 def run(cfg: DictConfig) -> Path:
     from ddn_rl.pipeline import make_splits, model_config, train_and_evaluate
     from ddn_rl.training.dashboard import log_results_table
-    from ddn_rl.data.curation import CurationConfig, describe_protocol
+    from ddn_rl.data.curation import NON_CURATION_KEYS, CurationConfig, describe_protocol
+    from ddn_rl.utils.config import build_config
     from ddn_rl.evaluation.report import describe_evaluation, evaluation_note, metrics_table, write_results
     from ddn_rl.training.logging import close_logger, log_scalars, make_logger
     from ddn_rl.utils.io import atomic_write_text
@@ -93,7 +94,7 @@ def run(cfg: DictConfig) -> Path:
         plot = log_results_table(logger, "horizon_sweep", curves, METRICS, title=title, plot_path=run_dir / "horizon_sweep.png")
         tables = [f"## T = {h}\n\n" + metrics_table({s: curves[s][h] for s in systems}, metrics=METRICS) for h in horizons]
         first = records[0]["planning"]
-        description = describe_evaluation(describe_protocol(CurationConfig.from_mapping(cfg.data)), first["interval"],
+        description = describe_evaluation(describe_protocol(build_config(CurationConfig, cfg.data, "data", ignore=NON_CURATION_KEYS)), first["interval"],
                                           first["metric_variants"])
         md = atomic_write_text(run_dir / "horizon_sweep.md", f"# Horizon sweep ({title})\n\n" + evaluation_note(description)
                                + f"\n\nCells: % [{int(round(100 * float(cfg.confidence)))} % interval over that T's test videos].\n\n"

@@ -49,11 +49,12 @@ def set_threads(threads) -> None:
 
 def make_datasets(cfg: DictConfig, ctx):
     """The train split (this rank's shard) and the validation split; the test split is never opened."""
-    from ddn_rl.data.curation import CurationConfig
+    from ddn_rl.data.curation import NON_CURATION_KEYS, CurationConfig
+    from ddn_rl.utils.config import build_config
     from ddn_rl.data.dataset import CrossTaskPlanning
     from ddn_rl.training.distributed import barrier
 
-    curation = CurationConfig.from_mapping(cfg.data)
+    curation = build_config(CurationConfig, cfg.data, "data", ignore=NON_CURATION_KEYS)
     root = cfg.data.get("cache_root")
     root = hydra.utils.to_absolute_path(root) if root else None
     if cfg.batch_size % ctx.world_size:

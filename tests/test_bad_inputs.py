@@ -114,7 +114,7 @@ def test_every_video_without_features_says_so(release, tmp_path):
         ({"grad_clip": float("nan")}, "optim.grad_clip"),
         ({"name": ["adam"]}, "optim.name"),
         ({"scheduler": "plateau"}, "optim.scheduler"),
-        ({"find_unused_parameters": "no"}, "optim.find_unused_parameters"),
+        ({"find_unused_parameters": "maybe"}, "optim.find_unused_parameters"),  # yes/no: booleans (OmegaConf)
     ],
 )
 def test_optimiser_values_of_the_wrong_type_name_the_key(optim, key):

@@ -11,6 +11,7 @@ import yaml
 
 from ddn_rl.data.annotations import load_crosstask
 from ddn_rl.data.curation import (
+    NON_CURATION_KEYS,
     ConfigError,
     CurationConfig,
     ObservationWindow,
@@ -22,6 +23,7 @@ from ddn_rl.data.curation import (
 from ddn_rl.data.features import FeatureError, MissingFeaturesError, NpyFeatureSource
 from ddn_rl.data.standin import StandinFeatureSource
 from ddn_rl.data.toy import write_toy_features, write_toy_release
+from ddn_rl.utils.config import build_config
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -45,7 +47,7 @@ def test_default_yaml_lists_every_option_with_the_dataclass_defaults():
     fields = {f.name: f.default for f in dataclasses.fields(CurationConfig)}
     assert set(data) == set(fields) | {"cache_root"}
     assert {k: data[k] for k in fields} == fields
-    assert CurationConfig.from_mapping(data) == CurationConfig()
+    assert build_config(CurationConfig, data, "data", ignore=NON_CURATION_KEYS) == CurationConfig()
 
 
 @pytest.mark.parametrize(
@@ -58,39 +60,39 @@ def test_default_yaml_lists_every_option_with_the_dataclass_defaults():
         ("short_video", "keep", "data.short_video: 'keep' is not one of 'drop', 'pad'"),
         ("features", "i3d", "data.features: 'i3d' is not one of 'standin', 'real'"),
         ("missing_features", "warn", "data.missing_features: 'warn'"),
-        ("split_seed", "zero", "data.split_seed: expected an integer"),
+        ("split_seed", "zero", "data.split_seed: Value 'zero' of type 'str' could not be converted to Integer"),
         ("val_fraction", 1.0, r"data.val_fraction: expected a number in \[0, 1\)"),
         ("video_fraction", 0.0, r"data.video_fraction: expected a number in \(0, 1\]"),
         ("max_videos", 0, "data.max_videos: expected null or an integer >= 1"),
-        ("keep_frames", "yes", "data.keep_frames: expected true or false"),
+        ("keep_frames", "maybe", "data.keep_frames: Value 'maybe' is not a valid bool"),
         ("frames", 5, "data.frames: only used with observation 'custom'"),
-        ("colour", "red", "data.colour: unknown option"),
+        ("colour", "red", "data.colour: unknown key; known keys are"),
     ],
 )
 def test_bad_options_name_the_key(key, value, message):
     with pytest.raises(ConfigError, match=message):
-        CurationConfig.from_mapping({key: value})
+        build_config(CurationConfig, {key: value}, "data", ignore=NON_CURATION_KEYS)
 
 
 def test_custom_window_and_real_features_need_their_options():
     with pytest.raises(ConfigError, match="data.frames: expected an integer >= 1"):
-        CurationConfig.from_mapping({"observation": "custom", "anchor": "inside", "reduce": "mean"})
+        build_config(CurationConfig, {"observation": "custom", "anchor": "inside", "reduce": "mean"}, "data", ignore=NON_CURATION_KEYS)
     with pytest.raises(ConfigError, match="data.anchor: required with observation 'custom'"):
-        CurationConfig.from_mapping({"observation": "custom", "frames": 2, "reduce": "mean"})
+        build_config(CurationConfig, {"observation": "custom", "frames": 2, "reduce": "mean"}, "data", ignore=NON_CURATION_KEYS)
     with pytest.raises(ConfigError, match="data.features_root: required when features is 'real'"):
-        CurationConfig.from_mapping({"features": "real"})
+        build_config(CurationConfig, {"features": "real"}, "data", ignore=NON_CURATION_KEYS)
     with pytest.raises(ConfigError, match="data.reduce"):
         CurationConfig(observation="custom", frames=2, anchor="inside", reduce="sum")
-    c = CurationConfig.from_mapping({"observation": "custom", "frames": 4, "anchor": "outside", "reduce": "concat"})
+    c = build_config(CurationConfig, {"observation": "custom", "frames": 4, "anchor": "outside", "reduce": "concat"}, "data", ignore=NON_CURATION_KEYS)
     assert c.window() == ObservationWindow(4, "outside", "concat") and c.obs_dim == 4 * 3200
 
 
-def test_from_mapping_accepts_an_omegaconf_node_and_resolves_relative_paths(tmp_path, monkeypatch):
+def test_build_config_accepts_an_omegaconf_node_and_resolves_relative_paths(tmp_path, monkeypatch):
     from omegaconf import OmegaConf
 
     monkeypatch.chdir(tmp_path)
     node = OmegaConf.create({"split": "random", "annotations_root": "rel/root", "cache_root": "ignored"})
-    c = CurationConfig.from_mapping(node)
+    c = build_config(CurationConfig, node, "data", ignore=NON_CURATION_KEYS)
     assert c.split == "random" and c.annotations_root == str(tmp_path / "rel" / "root")
 
 

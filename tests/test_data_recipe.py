@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from ddn_rl.data.curation import ConfigError, CurationConfig
+from ddn_rl.data.curation import NON_CURATION_KEYS, ConfigError, CurationConfig
+from ddn_rl.utils.config import build_config
 from ddn_rl.data.toy import write_toy_release
 
 REPO = Path(__file__).resolve().parents[1]
@@ -33,7 +34,7 @@ def _compose(overrides):
 )
 def test_data_presets_override_the_default(preset, expected):
     cfg = _compose([f"data={preset}", "horizon=4"])
-    config = CurationConfig.from_mapping(cfg.data)
+    config = build_config(CurationConfig, cfg.data, "data", ignore=NON_CURATION_KEYS)
     assert cfg.horizon == 4 and "cache_root" in cfg.data
     for key, value in expected.items():
         assert getattr(config, key) == value
@@ -42,9 +43,9 @@ def test_data_presets_override_the_default(preset, expected):
 def test_real_preset_needs_a_features_root(monkeypatch, tmp_path):
     monkeypatch.delenv("CROSSTASK_FEATURES", raising=False)
     with pytest.raises(ConfigError, match="data.features_root: required"):
-        CurationConfig.from_mapping(_compose(["data=real"]).data)
+        build_config(CurationConfig, _compose(["data=real"]).data, "data", ignore=NON_CURATION_KEYS)
     monkeypatch.setenv("CROSSTASK_FEATURES", str(tmp_path))
-    assert CurationConfig.from_mapping(_compose(["data=real"]).data).features_root == str(tmp_path)
+    assert build_config(CurationConfig, _compose(["data=real"]).data, "data", ignore=NON_CURATION_KEYS).features_root == str(tmp_path)
 
 
 @pytest.mark.slow  # recipe subprocess runs

@@ -1,7 +1,7 @@
 """Fuzz suite (hypothesis): every generated input ends in a result or one of the project's own errors.
 
 Inputs: annotation CSVs, task files, video lists and split files; ``.npy`` feature files; the ``optim``
-and ``data`` configs (:func:`~ddn_rl.training.resolve_optim`, :meth:`CurationConfig.from_mapping`);
+and ``data`` configs (:func:`~ddn_rl.training.resolve_optim`, ``build_config(CurationConfig, ...)``);
 checkpoints (random bytes, flipped bytes, cut files). Never another exception, never a multi-line message,
 never a hang (each case runs under a watchdog). The number of cases is ``DDN_RL_FUZZ_EXAMPLES`` per test
 (tests/conftest.py); every case run is counted and the counts are printed at the end of the module
@@ -28,7 +28,8 @@ from hypothesis import strategies as st  # noqa: E402
 
 from ddn_rl.data.annotations import AnnotationError, CrossTaskRelease, Task, parse_annotation, parse_tasks, parse_video_list  # noqa: E402
 from ddn_rl.data.cache import CacheIntegrityError  # noqa: E402
-from ddn_rl.data.curation import ConfigError, CurationConfig  # noqa: E402
+from ddn_rl.data.curation import NON_CURATION_KEYS, ConfigError, CurationConfig  # noqa: E402
+from ddn_rl.utils.config import build_config  # noqa: E402
 from ddn_rl.data.features import FeatureError, NpyFeatureSource  # noqa: E402
 from ddn_rl.training import resolve_optim  # noqa: E402
 from ddn_rl.training.checkpoint import CheckpointError, load_checkpoint, load_system  # noqa: E402
@@ -258,7 +259,7 @@ def test_fuzz_optim_config(optim):
         import torch
 
         assert 0 < cfg["lr"] < float("inf") and 0 < cfg["scheduler"]["factor"] < 1
-        from ddn_rl.training.loop import make_optimizer, make_scheduler
+        from ddn_rl.training.optim import make_optimizer, make_scheduler
 
         opt = make_optimizer([torch.nn.Parameter(torch.zeros(2))], cfg)  # what training builds from it
         make_scheduler(opt, cfg)
@@ -284,7 +285,7 @@ _VALID_DATA = st.fixed_dictionaries({}, optional={
 @_seed
 @given(data=st.one_of(st.dictionaries(st.sampled_from(_DATA_KEYS), _DATA_VALUE, max_size=8), _VALID_DATA, _VALUE))
 def test_fuzz_data_config(data):
-    config = outcome("data config", lambda: CurationConfig.from_mapping(data))
+    config = outcome("data config", lambda: build_config(CurationConfig, data, "data", ignore=NON_CURATION_KEYS))
     if config is not None:
         assert config.window().obs_dim >= 3200 and isinstance(config.cache_options(), dict)
 

@@ -12,6 +12,7 @@ import pytest
 
 from ddn_rl.data.annotations import load_crosstask
 from ddn_rl.data.curation import (
+    NON_CURATION_KEYS,
     CurationConfig,
     ObservationWindow,
     _boundaries,
@@ -20,6 +21,7 @@ from ddn_rl.data.curation import (
     describe_protocol,
     describe_windows,
 )
+from ddn_rl.utils.config import build_config
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -28,7 +30,7 @@ def _preset(name: str, *overrides: str) -> CurationConfig:
     from hydra import compose, initialize_config_dir
 
     with initialize_config_dir(config_dir=str(REPO / "configs"), version_base="1.3"):
-        return CurationConfig.from_mapping(compose(config_name="curate", overrides=[f"data={name}", *overrides]).data)
+        return build_config(CurationConfig, compose(config_name="curate", overrides=[f"data={name}", *overrides]).data, "data", ignore=NON_CURATION_KEYS)
 
 
 @pytest.fixture(scope="module")

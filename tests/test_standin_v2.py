@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from ddn_rl.data.annotations import Segment, Task, VideoAnnotation, load_crosstask
-from ddn_rl.data.curation import ConfigError, CurationConfig, curate
+from ddn_rl.data.curation import NON_CURATION_KEYS, ConfigError, CurationConfig, curate
+from ddn_rl.utils.config import build_config
 from ddn_rl.data.feature_sources import make_feature_source
 from ddn_rl.data.features import BLOCKS, FEATURE_DIM
 from ddn_rl.data.standin import StandinFeatureSource
@@ -209,9 +210,9 @@ def test_preconditions_never_form_a_cycle():
 
 # ---- wiring: config, source, cache key, curation -----------------------------------------------------------
 def test_config_accepts_standin_v2_and_the_error_lists_it():
-    assert CurationConfig.from_mapping({"features": "standin_v2"}).features == "standin_v2"
+    assert build_config(CurationConfig, {"features": "standin_v2"}, "data", ignore=NON_CURATION_KEYS).features == "standin_v2"
     with pytest.raises(ConfigError, match="data.features: 'v3' is not one of 'standin', 'real', 'standin_v2'"):
-        CurationConfig.from_mapping({"features": "v3"})
+        build_config(CurationConfig, {"features": "v3"}, "data", ignore=NON_CURATION_KEYS)
 
 
 def test_make_feature_source_and_the_cache_key_separate_v1_and_v2():

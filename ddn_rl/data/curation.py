@@ -12,15 +12,20 @@ trajectories of all splits as memory-mapped TensorDicts and returns the report (
 kept, dropped, padded or clipped per split and task, and why).
 
 Examples:
-    >>> config = CurationConfig.from_mapping({"split": "random", "vocabulary": 133})
+    >>> from ddn_rl.utils.config import build_config
+    >>> config = build_config(CurationConfig, {"split": "random", "vocabulary": 133}, "data")
     >>> config.window()
     ObservationWindow(frames=3, anchor='inside', reduce='mean')
     >>> config.obs_dim
     3200
-    >>> CurationConfig.from_mapping({"split": "foo"})
+    >>> build_config(CurationConfig, {"split": "foo"}, "data")
     Traceback (most recent call last):
     ...
-    ddn_rl.data.curation.ConfigError: data.split: 'foo' is not one of 'pdpp', 'plate', 'random'
+    ddn_rl.utils.config.ConfigError: data.split: 'foo' is not one of 'pdpp', 'plate', 'random'
+    >>> build_config(CurationConfig, {"vocabullary": 133}, "data")
+    Traceback (most recent call last):
+    ...
+    ddn_rl.utils.config.ConfigError: data.vocabullary: unknown key; known keys are ['anchor', ...]
 """
 
 from __future__ import annotations
@@ -39,6 +44,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from ddn_rl.utils.config import ConfigError
+
 from ._blas import single_threaded_blas
 from .annotations import CrossTaskRelease, VideoAnnotation
 from .features import FEATURE_DIM, FeatureSource, MissingFeaturesError
@@ -50,11 +57,6 @@ CURATION_VERSION = 1
 SPLITS = ("train", "val", "test")
 #: Fraction of videos (per task) that goes to test in the seeded ``random`` split.
 RANDOM_TEST_FRACTION = 0.3
-
-
-class ConfigError(ValueError):
-    """A data option (or another config option, e.g. ``optim.*``) has an unknown name or a bad value; the
-    message names the key."""
 
 
 @dataclass(frozen=True)
@@ -152,7 +154,7 @@ NON_CURATION_KEYS = ("cache_root",)
 _PATH_KEYS = ("annotations_root", "features_root", "split_root")
 
 
-@dataclass(frozen=True)
+@dataclass
 class CurationConfig:
     """Every protocol option of curation, with its default (``docs/data.md`` explains each).
 
@@ -217,43 +219,11 @@ class CurationConfig:
 
     def __post_init__(self):
         self._validate("data")
+        for key in _PATH_KEYS:  # relative to where the program was started (hydra's original cwd)
+            if getattr(self, key) is not None:
+                setattr(self, key, _absolute_path(getattr(self, key)))
 
-    # ---- construction and validation -----------------------------------------------------------------
-    @classmethod
-    def from_mapping(cls, mapping: Mapping[str, Any] | None = None, *, prefix: str = "data") -> CurationConfig:
-        """Build from a dict or omegaconf ``DictConfig`` (e.g. hydra's ``cfg.data``).
-
-        Unknown keys and bad values raise :class:`ConfigError` naming ``<prefix>.<key>``; ``cache_root``
-        is accepted and ignored (the dataset reads it). Relative paths are made absolute against the
-        directory the program was started from (hydra's original cwd under a hydra app).
-        """
-        if mapping is None:
-            mapping = {}
-        try:
-            from omegaconf import DictConfig, OmegaConf
-
-            if isinstance(mapping, DictConfig):
-                mapping = OmegaConf.to_container(mapping, resolve=True)
-        except ImportError:  # pragma: no cover - omegaconf comes with hydra
-            pass
-        if not isinstance(mapping, Mapping):
-            raise ConfigError(f"{prefix}: expected a mapping of options, got {type(mapping).__name__}")
-        names = {f.name for f in dataclasses.fields(cls)}
-        values = {}
-        for key, value in mapping.items():
-            if key in NON_CURATION_KEYS:
-                continue
-            if key not in names:
-                raise ConfigError(f"{prefix}.{key}: unknown option (known: {', '.join(sorted(names))})")
-            if key in _PATH_KEYS and value is not None:
-                value = _absolute_path(value)
-            values[key] = value
-        obj = cls.__new__(cls)
-        for f in dataclasses.fields(cls):
-            object.__setattr__(obj, f.name, values.get(f.name, f.default))
-        obj._validate(prefix)
-        return obj
-
+    # ---- validation ----------------------------------------------------------------------------------
     def replace(self, **changes) -> CurationConfig:
         """A copy with some options changed (validated)."""
         return dataclasses.replace(self, **changes)
@@ -351,6 +321,16 @@ class CurationConfig:
         if self.features == "real":
             opts.pop("standin_seed")  # both stand-in renderers keep it (and add version + parameter digest)
         return opts
+
+
+@dataclass
+class DataConfig(CurationConfig):
+    """The recipes' ``data`` section (``configs/data/*.yaml``, hydra's ``data/schema``): every curation option
+    and ``cache_root``, where the curated datasets are cached (``null``: ``$DDN_RL_CACHE`` or
+    ``~/.cache/ddn_rl``; not a curation option, so not part of the cache key). The library builds the
+    curation options alone: ``build_config(CurationConfig, cfg.data, "data", ignore=NON_CURATION_KEYS)``."""
+
+    cache_root: str | None = None
 
 
 def _is_int(x) -> bool:

@@ -45,7 +45,6 @@ Examples:
 
 from __future__ import annotations
 
-import copy
 import logging
 import math
 import shutil
@@ -56,7 +55,6 @@ from typing import Any, Callable, Mapping
 
 import torch
 
-from ddn_rl.data.curation import ConfigError
 from ddn_rl.training import distributed as ddist
 from ddn_rl.training.checkpoint import (
     CheckpointError,
@@ -68,31 +66,17 @@ from ddn_rl.training.checkpoint import (
 )
 from ddn_rl.training.dashboard import ValidationDashboard
 from ddn_rl.training.logging import flatten_metrics, log_artifact, log_scalars
+from ddn_rl.training.optim import TrainingConfig, make_optimizer, make_scheduler, resolve_optim
+from ddn_rl.utils.config import ConfigError, config_dict
 from ddn_rl.utils.io import atomic_save
 from ddn_rl.training.seeding import capture_rng_state, restore_rng_state, sampling_generator, seed_everything
 
 log = logging.getLogger(__name__)
 
 #: every ``optim`` key and its default (paper: Adam 1e-4, ReduceLROnPlateau 0.5 / 5, 200 epochs)
-OPTIM_DEFAULTS: dict[str, Any] = {
-    "name": "adam",
-    "lr": 1e-4,
-    "weight_decay": 0.0,
-    "betas": [0.9, 0.999],
-    "epochs": 200,
-    "steps_per_epoch": None,
-    "grad_clip": None,
-    "scheduler": {"name": "plateau", "factor": 0.5, "patience": 5, "min_lr": 0.0},
-    "early_stopping": None,
-    "val_every": 1,
-    "val_batch_size": 256,
-    "selection": ["success_rate", "mean_accuracy"],  # systems that cannot plan: WALKTHROUGH_SELECTION
-    "find_unused_parameters": False,
-}
+OPTIM_DEFAULTS: dict[str, Any] = config_dict(TrainingConfig())
 #: model selection for systems that only order walkthrough clips, when ``optim.selection`` is the default
 WALKTHROUGH_SELECTION = ["pairwise_accuracy", "-hamming_distance"]
-OPTIMIZERS = ("adam", "adamw")
-SCHEDULERS = ("plateau", "none")
 
 
 @dataclass
@@ -108,110 +92,6 @@ class TrainResult:
     val_metrics: dict
     history: list[dict] = field(default_factory=list)
     best_epoch: int | None = None
-
-
-def _finite(x) -> bool:
-    try:
-        return math.isfinite(float(x))
-    except OverflowError:  # an int beyond float's range
-        return False
-
-
-def resolve_optim(optim: Mapping[str, Any] | None) -> dict[str, Any]:
-    """``OPTIM_DEFAULTS`` updated with ``optim``; unknown keys and bad values raise a
-    :class:`~ddn_rl.data.curation.ConfigError` (a ``ValueError``) naming ``optim.<key>``.
-
-    Examples:
-        >>> resolve_optim({"lr": 0.01})["scheduler"]["patience"]
-        5
-        >>> resolve_optim({"lr_rate": 0.01})
-        Traceback (most recent call last):
-        ...
-        ddn_rl.data.curation.ConfigError: optim: unknown key(s) ['lr_rate']; ...
-    """
-    if optim is not None and not isinstance(optim, dict) and hasattr(optim, "items"):
-        from omegaconf import OmegaConf
-
-        optim = OmegaConf.to_container(optim, resolve=True)
-    if optim is not None and not isinstance(optim, Mapping):
-        raise ConfigError(f"optim: expected a mapping of options, got {optim!r}")
-    optim = dict(optim or {})
-    unknown = sorted(map(str, set(optim) - set(OPTIM_DEFAULTS)))
-    if unknown:
-        raise ConfigError(f"optim: unknown key(s) {unknown}; known keys are {sorted(OPTIM_DEFAULTS)}")
-    cfg = copy.deepcopy(OPTIM_DEFAULTS)
-    sched = optim.pop("scheduler", None)
-    if sched is not None and not isinstance(sched, Mapping):
-        raise ConfigError(f"optim.scheduler: expected a mapping of options, got {sched!r}")
-    sched = dict(sched or {})
-    bad = sorted(map(str, set(sched) - set(cfg["scheduler"])))
-    if bad:
-        raise ConfigError(f"optim.scheduler: unknown key(s) {bad}; known keys are {sorted(cfg['scheduler'])}")
-    cfg["scheduler"].update(sched)
-    cfg.update(optim)
-
-    def positive(key, value, integer=False, allow_none=False, allow_zero=False):
-        if value is None and allow_none:
-            return
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and (integer and isinstance(value, int) or _finite(value))
-        if integer:
-            ok = ok and (isinstance(value, int) or value.is_integer())
-        if not ok or value < 0 or (value == 0 and not allow_zero):
-            kind = "integer" if integer else "finite number"
-            raise ConfigError(f"optim.{key}: must be a {'non-negative' if allow_zero else 'positive'} {kind}, got {value!r}")
-
-    if not isinstance(cfg["name"], str) or cfg["name"] not in OPTIMIZERS:
-        raise ConfigError(f"optim.name: {cfg['name']!r} is not one of {list(OPTIMIZERS)}")
-    positive("lr", cfg["lr"])
-    positive("weight_decay", cfg["weight_decay"], allow_zero=True)
-    positive("epochs", cfg["epochs"], integer=True, allow_zero=True)
-    positive("steps_per_epoch", cfg["steps_per_epoch"], integer=True, allow_none=True)
-    positive("grad_clip", cfg["grad_clip"], allow_none=True)
-    positive("early_stopping", cfg["early_stopping"], integer=True, allow_none=True)
-    positive("val_every", cfg["val_every"], integer=True)
-    positive("val_batch_size", cfg["val_batch_size"], integer=True)
-    def number(x) -> bool:
-        return isinstance(x, (int, float)) and not isinstance(x, bool) and _finite(x)
-
-    if not (isinstance(cfg["betas"], (list, tuple)) and len(cfg["betas"]) == 2
-            and all(number(b) and 0 <= b < 1 for b in cfg["betas"])):
-        raise ConfigError(f"optim.betas: must be two numbers in [0, 1), got {cfg['betas']!r}")
-    cfg["betas"] = [float(b) for b in cfg["betas"]]
-    s = cfg["scheduler"]
-    if not isinstance(s["name"], str) or s["name"] not in SCHEDULERS:
-        raise ConfigError(f"optim.scheduler.name: {s['name']!r} is not one of {list(SCHEDULERS)}")
-    if not (number(s["factor"]) and 0 < s["factor"] < 1):
-        raise ConfigError(f"optim.scheduler.factor: must be in (0, 1), got {s['factor']!r}")
-    positive("scheduler.patience", s["patience"], integer=True, allow_zero=True)
-    positive("scheduler.min_lr", s["min_lr"], allow_zero=True)
-    selection = cfg["selection"]
-    if isinstance(selection, str):
-        selection = [selection]
-    if not isinstance(selection, (list, tuple)) or not selection or not all(isinstance(k, str) and k.lstrip("-") for k in selection):
-        raise ConfigError(f"optim.selection: must be a list of metric names, got {cfg['selection']!r}")
-    cfg["selection"] = list(selection)
-    if not isinstance(cfg["find_unused_parameters"], bool):
-        raise ConfigError(f"optim.find_unused_parameters: expected true or false, got {cfg['find_unused_parameters']!r}")
-    for key in ("epochs", "steps_per_epoch", "early_stopping", "val_every", "val_batch_size"):
-        if cfg[key] is not None:
-            cfg[key] = int(cfg[key])
-    return cfg
-
-
-def make_optimizer(parameters, cfg: Mapping[str, Any]) -> torch.optim.Optimizer:
-    """Adam or AdamW from a resolved ``optim`` config."""
-    cls = torch.optim.Adam if cfg["name"] == "adam" else torch.optim.AdamW
-    return cls(parameters, lr=cfg["lr"], betas=tuple(cfg["betas"]), weight_decay=cfg["weight_decay"])
-
-
-def make_scheduler(optimizer: torch.optim.Optimizer, cfg: Mapping[str, Any]):
-    """ReduceLROnPlateau (mode min) from a resolved ``optim`` config, or None."""
-    s = cfg["scheduler"]
-    if s["name"] == "none":
-        return None
-    return torch.optim.lr_scheduler.ReduceLROnPlateau(
-        optimizer, mode="min", factor=s["factor"], patience=s["patience"], min_lr=s["min_lr"]
-    )
 
 
 def evaluate_windows(system, data, batch_size: int = 256, with_loss: bool = True, seed: int = 0,
