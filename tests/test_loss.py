@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import inspect
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -9,7 +11,9 @@ from tensordict import TensorDict
 
 from ddn_rl.modules import DDNConfig, DualDynamicsNetwork
 from ddn_rl.objectives import DDNLoss, latent_statistics
+from ddn_rl.objectives.ddn import DDNLossConfig
 from ddn_rl.training.synthetic import SyntheticWindows
+from ddn_rl.utils.config import build_config, config_dict
 
 OBS, A, T, B = 12, 5, 3, 6
 
@@ -201,8 +205,14 @@ def test_bad_input_and_options():
         DDNLoss(ddn, state_input="teacher")
     with pytest.raises(ValueError, match="model.loss.alpha"):
         DDNLoss(ddn, alpha=-1)
-    with pytest.raises(ValueError, match=r"unknown key\(s\) \['alhpa'\]"):
-        DDNLoss.from_mapping(ddn, {"alhpa": 0.1})
+    with pytest.raises(ValueError, match=r"model\.loss\.alhpa: unknown key"):
+        build_config(DDNLossConfig, {"alhpa": 0.1}, "model.loss")
+
+
+def test_the_loss_config_has_the_constructor_options_and_defaults():
+    params = inspect.signature(DDNLoss.__init__).parameters
+    defaults = {name: p.default for name, p in params.items() if name not in ("self", "ddn")}
+    assert config_dict(DDNLossConfig()) == defaults and DDNLoss.OPTIONS == tuple(defaults)
 
 
 def _train(ddn, steps=300, seed=0, alpha=0.001):

@@ -38,6 +38,7 @@ Examples:
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict
@@ -79,6 +80,28 @@ class _GaussianHead(nn.Module):
         return mean, std.log()
 
 
+@dataclass
+class CausalInfoGANConfig:
+    """The ``model`` section of ``model=causal_infogan`` (a structured config: keys and types checked, ``model.<key>``)."""
+
+    code_dim: int = 8  # dimension of the planning code s
+    noise_dim: int = 16  # generator noise z, shared by the two observations of a pair
+    hidden_dim: int = 128
+    layers: int = 2  # linear layers of each network
+    activation: str = "leaky_relu"
+    mi_weight: float = 1.0
+    min_std: float = 0.05  # floor of the transition's and the posterior's std
+    standardize: bool = True
+    pairs_per_window: int = 1  # real pairs drawn per window and step (0: all T); the cost is in D over 2·D inputs
+    # discriminator stabilisers (on 6400-d feature pairs an unconstrained D wins within an epoch)
+    spectral_norm: bool = True  # spectral normalisation of D's linear layers
+    instance_noise: float = 0.0  # std of Gaussian noise added to D's real and fake inputs (standardised units)
+    label_smoothing: float = 0.0  # one-sided: real pairs are labelled 1 - label_smoothing
+    # G's output = MLP(s, z) + a learned per-dimension Gaussian residual: the low-rank MLP output
+    # alone lies in a <= hidden_dim subspace of the D-dim features, which D separates trivially
+    generator_noise: bool = True
+
+
 @register_system("causal_infogan")
 class CausalInfoGANSystem(PlanningSystem):
     """GAN over consecutive clip pairs with a latent transition model; orders clips by ``log T``."""
@@ -86,28 +109,10 @@ class CausalInfoGANSystem(PlanningSystem):
     trainable = True
     supports_walkthrough = True
     supports_planning = False
-    DEFAULTS = {
-        "code_dim": 8,  # dimension of the planning code s
-        "noise_dim": 16,  # generator noise z, shared by the two observations of a pair
-        "hidden_dim": 128,
-        "layers": 2,  # linear layers of each network
-        "activation": "leaky_relu",
-        "mi_weight": 1.0,
-        "min_std": 0.05,  # floor of the transition's and the posterior's std
-        "standardize": True,
-        "pairs_per_window": 1,  # real pairs drawn per window and step (0: all T); the cost is in D over 2·D inputs
-        # discriminator stabilisers (on 6400-d feature pairs an unconstrained D wins within an epoch)
-        "spectral_norm": True,  # spectral normalisation of D's linear layers
-        "instance_noise": 0.0,  # std of Gaussian noise added to D's real and fake inputs (standardised units)
-        "label_smoothing": 0.0,  # one-sided: real pairs are labelled 1 - label_smoothing
-        # G's output = MLP(s, z) + a learned per-dimension Gaussian residual: the low-rank MLP output
-        # alone lies in a <= hidden_dim subspace of the D-dim features, which D separates trivially
-        "generator_noise": True,
-    }
 
     def __init__(self, obs_dim: int, num_actions: int, horizon: int, config=None):
         super().__init__(obs_dim, num_actions, horizon, config)
-        cfg = self.cfg = resolve_config(self.system_name, self.config, self.DEFAULTS)
+        cfg = self.cfg = resolve_config(self.system_name, self.config, CausalInfoGANConfig)
         self.config = dict(self.cfg)  # resolved: what a checkpoint stores to rebuild it
         require_positive(cfg, "code_dim", "noise_dim", "hidden_dim", "layers", "min_std")
         if cfg["pairs_per_window"] < 0:

@@ -1,19 +1,20 @@
 """Pieces the baselines share: config validation, feature standardisation, window helpers.
 
-:func:`resolve_config` checks a system's ``model.*`` mapping against its defaults (unknown keys and
-wrong types raise a :class:`ValueError` naming the key). :class:`FeatureStandardizer` holds per-dimension
+:func:`resolve_config` builds a system's ``model.*`` mapping into its structured config (a dataclass:
+unknown keys and wrong types raise a :class:`~ddn_rl.utils.config.ConfigError` naming the key). :class:`FeatureStandardizer` holds per-dimension
 mean and standard deviation of the training features as buffers (so they travel in checkpoints).
 :func:`window_clips` cuts the walkthrough clips of a ``[B, T]`` window batch, :func:`planning_horizon`
 reads the horizon a ``plan`` call asks for, and :func:`identity_ends` checks permutation outputs.
 
 Examples:
     >>> import torch
-    >>> resolve_config("demo", {"hidden_dim": 8}, {"hidden_dim": 128, "seed": 0})
-    {'hidden_dim': 8, 'seed': 0}
-    >>> resolve_config("demo", {"hiden_dim": 8}, {"hidden_dim": 128})
+    >>> from ddn_rl.baselines.upn import UPNConfig
+    >>> resolve_config("upn", {"name": "upn", "hidden_dim": "8"}, UPNConfig)["hidden_dim"]
+    8
+    >>> resolve_config("upn", {"hiden_dim": 8}, UPNConfig)
     Traceback (most recent call last):
     ...
-    ValueError: model: unknown key(s) ['hiden_dim'] for system 'demo'; known keys are ['hidden_dim']
+    ddn_rl.utils.config.ConfigError: model.hiden_dim: unknown key; known keys are ['activation', 'dynamics_layers', ...]
     >>> s = FeatureStandardizer(3)
     >>> s.update(torch.tensor([[0.0, 1.0, 2.0], [2.0, 1.0, 4.0]]))
     >>> s.finalize()
@@ -28,6 +29,8 @@ from typing import Any, Mapping
 import torch
 from torch import nn
 
+from ddn_rl.utils.config import build_config, config_dict
+
 __all__ = [
     "FeatureStandardizer",
     "check_permutations",
@@ -38,58 +41,18 @@ __all__ = [
 ]
 
 
-def _plain(value: Any) -> Any:
-    """omegaconf containers -> plain Python containers (lists, dicts)."""
-    if hasattr(value, "items") and not isinstance(value, dict):
-        from omegaconf import OmegaConf
+def resolve_config(system_name: str, config: Mapping[str, Any] | None, schema: type) -> dict:
+    """``config`` (a mapping or ``DictConfig``) built into the dataclass ``schema``, as a plain dict.
 
-        return OmegaConf.to_container(value, resolve=True)
-    if hasattr(value, "__iter__") and type(value).__name__ == "ListConfig":
-        from omegaconf import OmegaConf
-
-        return OmegaConf.to_container(value, resolve=True)
-    return value
-
-
-def resolve_config(system_name: str, config: Mapping[str, Any] | None, defaults: Mapping[str, Any]) -> dict:
-    """Merge ``config`` into ``defaults``; reject unknown keys and values of the wrong type.
-
-    A ``name`` key equal to ``system_name`` is accepted and dropped (hydra model configs carry it). Types
-    follow the default: ints must be ints (not bools), floats accept ints, bools must be bools, strings
-    must be strings, and a ``None`` default accepts anything.
+    A ``name`` key equal to ``system_name`` is accepted and dropped (hydra model configs carry it).
+    OmegaConf checks keys and types (:func:`~ddn_rl.utils.config.build_config`): an int field takes
+    ints (and their strings), a float field ints too, a bool field true/false (and yes/no).
     """
-    config = dict(_plain(config) or {})
+    config = dict(config or {})
     name = config.pop("name", system_name)
     if name != system_name:
         raise ValueError(f"model.name: {name!r} does not match the system being built ({system_name!r})")
-    unknown = sorted(set(config) - set(defaults))
-    if unknown:
-        raise ValueError(f"model: unknown key(s) {unknown} for system {system_name!r}; known keys are {sorted(defaults)}")
-    out = dict(defaults)
-    for key, value in config.items():
-        value = _plain(value)
-        default = defaults[key]
-        if default is None:
-            pass
-        elif isinstance(default, bool):
-            if not isinstance(value, bool):
-                raise ValueError(f"model.{key}: expected true/false, got {value!r}")
-        elif isinstance(default, int):
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise ValueError(f"model.{key}: expected an integer, got {value!r}")
-        elif isinstance(default, float):
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f"model.{key}: expected a number, got {value!r}")
-            value = float(value)
-        elif isinstance(default, str):
-            if not isinstance(value, str):
-                raise ValueError(f"model.{key}: expected a string, got {value!r}")
-        elif isinstance(default, (list, tuple)):
-            if not isinstance(value, (list, tuple)):
-                raise ValueError(f"model.{key}: expected a list, got {value!r}")
-            value = list(value)
-        out[key] = value
-    return out
+    return config_dict(build_config(schema, config, "model"))
 
 
 def require_positive(cfg: Mapping[str, Any], *keys: str) -> None:

@@ -18,6 +18,8 @@ Examples:
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
 from ddn_rl.baselines.common import check_clips, planning_horizon, resolve_config
@@ -26,17 +28,23 @@ from ddn_rl.systems.base import PlanningSystem, register_system
 __all__ = ["RandomSystem"]
 
 
+@dataclass
+class RandomConfig:
+    """The ``model`` section of ``model=random`` (a structured config: keys and types checked, ``model.<key>``)."""
+
+    seed: int = 0
+
+
 @register_system("random")
 class RandomSystem(PlanningSystem):
     """Uniform plans over the ``A`` actions and uniform orders of the middle clips (seeded)."""
 
     trainable = False
     supports_walkthrough = True
-    DEFAULTS = {"seed": 0}
 
     def __init__(self, obs_dim: int, num_actions: int, horizon: int, config=None):
         super().__init__(obs_dim, num_actions, horizon, config)
-        self.cfg = resolve_config(self.system_name, self.config, self.DEFAULTS)
+        self.cfg = resolve_config(self.system_name, self.config, RandomConfig)
         self.config = dict(self.cfg)  # resolved: what a checkpoint stores to rebuild it
         self.generator = torch.Generator().manual_seed(self.cfg["seed"])
 

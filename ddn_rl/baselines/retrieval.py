@@ -38,6 +38,7 @@ from __future__ import annotations
 import itertools
 import logging
 import math
+from dataclasses import dataclass
 
 import torch
 
@@ -122,24 +123,28 @@ def best_assignment(cost: torch.Tensor, max_exact: int = 6) -> torch.Tensor:
     return out
 
 
+@dataclass
+class RetrievalConfig:
+    """The ``model`` section of ``model=retrieval`` (a structured config: keys and types checked, ``model.<key>``)."""
+
+    distance: str = "l2"  # l2 (squared Euclidean) | cosine, on standardised features
+    standardize: bool = True  # per-dimension z-scores with training statistics
+    chunk_size: int = 4096  # index rows per distance matrix
+    index_dtype: str = "float32"  # float32 | float16 (halves the index memory)
+    walkthrough_index: bool = True  # also store the clips of each window (needed by order())
+    max_exact_clips: int = 6  # exact clip assignment up to this many middle clips, greedy beyond
+
+
 @register_system("retrieval")
 class RetrievalSystem(PlanningSystem):
     """Nearest-neighbour planner over the training windows (see the module docstring)."""
 
     trainable = False
     supports_walkthrough = True
-    DEFAULTS = {
-        "distance": "l2",  # l2 (squared Euclidean) | cosine, on standardised features
-        "standardize": True,  # per-dimension z-scores with training statistics
-        "chunk_size": 4096,  # index rows per distance matrix
-        "index_dtype": "float32",  # float32 | float16 (halves the index memory)
-        "walkthrough_index": True,  # also store the clips of each window (needed by order())
-        "max_exact_clips": 6,  # exact clip assignment up to this many middle clips, greedy beyond
-    }
 
     def __init__(self, obs_dim: int, num_actions: int, horizon: int, config=None):
         super().__init__(obs_dim, num_actions, horizon, config)
-        self.cfg = resolve_config(self.system_name, self.config, self.DEFAULTS)
+        self.cfg = resolve_config(self.system_name, self.config, RetrievalConfig)
         self.config = dict(self.cfg)  # resolved: what a checkpoint stores to rebuild it
         require_choice(self.cfg, "distance", {"l2", "cosine"})
         require_choice(self.cfg, "index_dtype", {"float32", "float16"})

@@ -36,6 +36,7 @@ Examples:
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict
@@ -73,28 +74,32 @@ def viterbi_last_state(emission: torch.Tensor, log_initial: torch.Tensor, log_tr
     return state, score
 
 
+@dataclass
+class UAAAConfig:
+    """The ``model`` section of ``model=uaaa`` (a structured config: keys and types checked, ``model.<key>``)."""
+
+    latent_dim: int = 128  # observation embedding of the anticipation model
+    hidden_dim: int = 128  # hidden units of the encoders
+    encoder_layers: int = 2
+    rnn_hidden: int = 128  # anticipation GRU
+    rnn_layers: int = 2
+    recognizer_hidden: int = 128  # recogniser GRU
+    frame_dim: int | None = None  # width of one frame; None = the frame width of the data (obs_dim without frames)
+    stay_prob: float = 0.9  # HMM self-transition probability between frames
+    transition_smoothing: float = 1.0  # add-k smoothing of the action transition counts
+    activation: str = "relu"
+    frames_key: str = "observation_frames"
+
+
 @register_system("uaaa")
 class UAAASystem(PlanningSystem):
     """RNN-HMM recogniser of the start's action + goal-conditioned autoregressive anticipation RNN."""
 
     trainable = True
-    DEFAULTS = {
-        "latent_dim": 128,  # observation embedding of the anticipation model
-        "hidden_dim": 128,  # hidden units of the encoders
-        "encoder_layers": 2,
-        "rnn_hidden": 128,  # anticipation GRU
-        "rnn_layers": 2,
-        "recognizer_hidden": 128,  # recogniser GRU
-        "frame_dim": None,  # width of one frame; None = the frame width of the data (obs_dim without frames)
-        "stay_prob": 0.9,  # HMM self-transition probability between frames
-        "transition_smoothing": 1.0,  # add-k smoothing of the action transition counts
-        "activation": "relu",
-        "frames_key": "observation_frames",
-    }
 
     def __init__(self, obs_dim: int, num_actions: int, horizon: int, config=None):
         super().__init__(obs_dim, num_actions, horizon, config)
-        cfg = self.cfg = resolve_config(self.system_name, self.config, self.DEFAULTS)
+        cfg = self.cfg = resolve_config(self.system_name, self.config, UAAAConfig)
         self.config = dict(self.cfg)  # resolved: what a checkpoint stores to rebuild it
         require_positive(cfg, "latent_dim", "hidden_dim", "encoder_layers", "rnn_hidden", "rnn_layers", "recognizer_hidden")
         if not 0.0 < cfg["stay_prob"] < 1.0:

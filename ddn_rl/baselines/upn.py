@@ -34,6 +34,7 @@ Examples:
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict
@@ -46,27 +47,31 @@ from ddn_rl.systems.base import PlanningSystem, register_system
 __all__ = ["UPNSystem"]
 
 
+@dataclass
+class UPNConfig:
+    """The ``model`` section of ``model=upn`` (a structured config: keys and types checked, ``model.<key>``)."""
+
+    latent_dim: int = 128
+    hidden_dim: int = 128
+    encoder_layers: int = 2
+    dynamics_layers: int = 2
+    activation: str = "relu"
+    inner_steps: int = 5  # gradient steps of the inner planner
+    inner_lr: float = 1.0  # initial inner step size
+    learn_inner_lr: bool = True
+    temperature: float = 1.0  # softmax relaxation temperature
+    plan_loss: str = "squared"  # squared (‖x_T - x_g‖²) | huber (UPN's choice)
+
+
 @register_system("upn")
 class UPNSystem(PlanningSystem):
     """Latent encoder + latent dynamics over relaxed actions, planned by unrolled gradient descent."""
 
     trainable = True
-    DEFAULTS = {
-        "latent_dim": 128,
-        "hidden_dim": 128,
-        "encoder_layers": 2,
-        "dynamics_layers": 2,
-        "activation": "relu",
-        "inner_steps": 5,  # gradient steps of the inner planner
-        "inner_lr": 1.0,  # initial inner step size
-        "learn_inner_lr": True,
-        "temperature": 1.0,  # softmax relaxation temperature
-        "plan_loss": "squared",  # squared (‖x_T - x_g‖²) | huber (UPN's choice)
-    }
 
     def __init__(self, obs_dim: int, num_actions: int, horizon: int, config=None):
         super().__init__(obs_dim, num_actions, horizon, config)
-        cfg = self.cfg = resolve_config(self.system_name, self.config, self.DEFAULTS)
+        cfg = self.cfg = resolve_config(self.system_name, self.config, UPNConfig)
         self.config = dict(self.cfg)  # resolved: what a checkpoint stores to rebuild it
         require_positive(cfg, "latent_dim", "hidden_dim", "encoder_layers", "dynamics_layers", "inner_steps", "inner_lr", "temperature")
         if cfg["plan_loss"] not in ("squared", "huber"):

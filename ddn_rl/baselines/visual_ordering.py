@@ -26,6 +26,8 @@ Examples:
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from tensordict import TensorDict
 from torch import nn
@@ -37,6 +39,18 @@ from ddn_rl.systems.base import PlanningSystem, register_system
 __all__ = ["VisualOrderingSystem"]
 
 
+@dataclass
+class VisualOrderingConfig:
+    """The ``model`` section of ``model=visual_ordering`` (a structured config: keys and types checked, ``model.<key>``)."""
+
+    latent_dim: int = 128  # clip embedding
+    hidden_dim: int = 128
+    encoder_layers: int = 2
+    head_layers: int = 2  # layers of the pair classifier over [e_i, e_j, e_i * e_j]
+    activation: str = "relu"
+    balance_classes: bool = True  # weight positives by #negatives / #positives
+
+
 @register_system("visual_ordering")
 class VisualOrderingSystem(PlanningSystem):
     """Pairwise next-clip classifier over clip embeddings; greedy walkthrough ordering."""
@@ -44,18 +58,10 @@ class VisualOrderingSystem(PlanningSystem):
     trainable = True
     supports_walkthrough = True
     supports_planning = False
-    DEFAULTS = {
-        "latent_dim": 128,  # clip embedding
-        "hidden_dim": 128,
-        "encoder_layers": 2,
-        "head_layers": 2,  # layers of the pair classifier over [e_i, e_j, e_i * e_j]
-        "activation": "relu",
-        "balance_classes": True,  # weight positives by #negatives / #positives
-    }
 
     def __init__(self, obs_dim: int, num_actions: int, horizon: int, config=None):
         super().__init__(obs_dim, num_actions, horizon, config)
-        cfg = self.cfg = resolve_config(self.system_name, self.config, self.DEFAULTS)
+        cfg = self.cfg = resolve_config(self.system_name, self.config, VisualOrderingConfig)
         self.config = dict(self.cfg)  # resolved: what a checkpoint stores to rebuild it
         require_positive(cfg, "latent_dim", "hidden_dim", "encoder_layers", "head_layers")
         L = cfg["latent_dim"]

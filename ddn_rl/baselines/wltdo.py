@@ -25,6 +25,8 @@ Examples:
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from tensordict import TensorDict
 from torch import nn
@@ -36,25 +38,29 @@ from ddn_rl.systems.base import PlanningSystem, register_system
 __all__ = ["WLTDOSystem"]
 
 
+@dataclass
+class WLTDOConfig:
+    """The ``model`` section of ``model=wltdo`` (a structured config: keys and types checked, ``model.<key>``)."""
+
+    latent_dim: int = 128  # width of each observation embedding
+    hidden_dim: int = 128  # hidden units of the encoder
+    encoder_layers: int = 2  # linear layers of the encoder
+    rnn_hidden: int = 128
+    rnn_layers: int = 1
+    activation: str = "relu"
+    dropout: float = 0.0  # on the pair embedding
+    autoregressive: bool = False  # also feed the previous action (teacher forcing in training)
+
+
 @register_system("wltdo")
 class WLTDOSystem(PlanningSystem):
     """Siamese observation encoder + LSTM decoder with a softmax over actions at each step."""
 
     trainable = True
-    DEFAULTS = {
-        "latent_dim": 128,  # width of each observation embedding
-        "hidden_dim": 128,  # hidden units of the encoder
-        "encoder_layers": 2,  # linear layers of the encoder
-        "rnn_hidden": 128,
-        "rnn_layers": 1,
-        "activation": "relu",
-        "dropout": 0.0,  # on the pair embedding
-        "autoregressive": False,  # also feed the previous action (teacher forcing in training)
-    }
 
     def __init__(self, obs_dim: int, num_actions: int, horizon: int, config=None):
         super().__init__(obs_dim, num_actions, horizon, config)
-        cfg = self.cfg = resolve_config(self.system_name, self.config, self.DEFAULTS)
+        cfg = self.cfg = resolve_config(self.system_name, self.config, WLTDOConfig)
         self.config = dict(self.cfg)  # resolved: what a checkpoint stores to rebuild it
         require_positive(cfg, "latent_dim", "hidden_dim", "encoder_layers", "rnn_hidden", "rnn_layers")
         if not 0.0 <= cfg["dropout"] < 1.0:

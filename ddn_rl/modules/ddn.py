@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 from torch import nn
@@ -31,7 +31,9 @@ from ddn_rl.modules.encoders import ActionDecoder, ActionEmbedding, StateEncoder
 
 @dataclass
 class DDNConfig:
-    """Architecture of a DDN. Field names are the hydra ``model.*`` keys."""
+    """Architecture of a DDN. Field names are the hydra ``model.*`` keys (a structured config: a DDN
+    system's ``model`` section is checked against :class:`~ddn_rl.systems.ddn.DDNSystemConfig`, this
+    dataclass with ``loss`` and ``planner``)."""
 
     name: str = "ddn"
     latent_dim: int = 128
@@ -60,19 +62,6 @@ class DDNConfig:
             raise ValueError(f"model.prior_head: {self.prior_head!r} is not one of ['linear', 'decoder']")
         if not (self.use_forward_dynamics or self.use_conjugate_dynamics):
             raise ValueError("model: at least one of use_forward_dynamics / use_conjugate_dynamics must be true")
-
-    @classmethod
-    def from_mapping(cls, mapping: Mapping[str, Any], prefix: str = "model") -> "DDNConfig":
-        """Build from a dict or omegaconf node; unknown keys raise an error that names them."""
-        if hasattr(mapping, "items") and not isinstance(mapping, dict):
-            from omegaconf import OmegaConf
-
-            mapping = OmegaConf.to_container(mapping, resolve=True)
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(mapping) - known)
-        if unknown:
-            raise ValueError(f"{prefix}: unknown key(s) {unknown}; known keys are {sorted(known)}")
-        return cls(**dict(mapping))
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -87,9 +87,10 @@ Examples:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -104,6 +105,27 @@ ACTION_INPUTS = ("soft", "hard", "teacher")
 STATE_INPUTS = ("observed_after", "predicted", "observed_start")
 #: earlier name of ``"observed_start"`` (accepted, so older configs and checkpoints still load)
 STATE_INPUT_ALIASES = {"observed": "observed_start"}
+
+
+@dataclass
+class DDNLossConfig:
+    """The options of :class:`DDNLoss` as a structured config (the ``model.loss`` section of a DDN model
+    config; the defaults are the constructor's, which ``configs/model/ddn.yaml`` overrides). Keys and
+    types are checked when a model config is built; the values by the loss itself."""
+
+    alpha: float = 0.001
+    prior_weight: float = 1.0
+    reconstruction_weight: float = 1.0
+    action_input: str = "hard"
+    state_input: str = "observed_after"
+    detach_target: bool = False
+    rollout_weight: float = 0.0
+    goal_contrast_weight: float = 0.0
+    goal_contrast_negatives: int = 16
+    latent_reg_weight: float = 0.0
+    action_contrast_weight: float = 0.0
+    action_contrast_negatives: int = 0
+    diagnostics: bool = True
 
 
 def latent_statistics(states: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -207,11 +229,8 @@ class DDNLoss(LossModule):
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
 
-    OPTIONS = (
-        "alpha", "prior_weight", "reconstruction_weight", "action_input", "state_input", "detach_target",
-        "rollout_weight", "goal_contrast_weight", "goal_contrast_negatives", "latent_reg_weight",
-        "action_contrast_weight", "action_contrast_negatives", "diagnostics",
-    )
+    #: the constructor's options (the fields of :class:`DDNLossConfig`)
+    OPTIONS = tuple(f.name for f in dataclasses.fields(DDNLossConfig))
 
     def __init__(
         self,
@@ -269,17 +288,8 @@ class DDNLoss(LossModule):
         self.action_contrast_negatives = int(action_contrast_negatives)
         self.diagnostics = diagnostics
 
-    @classmethod
-    def from_mapping(cls, ddn: DualDynamicsNetwork, mapping: Mapping[str, Any] | None, prefix: str = "model.loss") -> "DDNLoss":
-        """Build from a config mapping; unknown keys raise an error that names them."""
-        mapping = dict(mapping or {})
-        unknown = sorted(set(mapping) - set(cls.OPTIONS))
-        if unknown:
-            raise ValueError(f"{prefix}: unknown key(s) {unknown}; known keys are {sorted(cls.OPTIONS)}")
-        return cls(ddn, **mapping)
-
     def options(self) -> dict[str, Any]:
-        """The loss options as a plain dict (what :meth:`from_mapping` accepts)."""
+        """The loss options as a plain dict (the :class:`DDNLossConfig` fields)."""
         return {name: getattr(self, name) for name in self.OPTIONS}
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:

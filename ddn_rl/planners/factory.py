@@ -1,7 +1,10 @@
-"""``build_planner``: a planner from a ``model.planner`` config mapping.
+"""``build_planner``: a planner from a ``model.planner`` config section.
 
-``type`` picks the planner (``beam``, the batched default, or ``queue``, the paper's form); the
-other keys are the planner's constructor options. Unknown keys and bad values raise
+``type`` picks the planner's structured config (``beam``: :class:`BeamPlannerConfig`, the batched
+default; ``queue``: :class:`QueuePlannerConfig`, the paper's form); the other keys are its fields.
+Each config names its class in ``_target_``, and the planner is built with hydra's
+``instantiate(config, ddn=ddn, horizon=horizon)``, so ``model.planner._target_`` may name a planner of
+one's own that takes the same options. Unknown keys and bad values raise
 :class:`~ddn_rl.planners.PlanningInputError` naming ``model.planner.<key>``.
 
 Examples:
@@ -13,47 +16,92 @@ Examples:
     Traceback (most recent call last):
     ...
     ddn_rl.planners.search.PlanningInputError: model.planner.beam_widht: unknown option for a 'beam' planner; known options are ['beam_width', ...]
+    >>> build_planner(ddn, 3, beam_width=0)
+    Traceback (most recent call last):
+    ...
+    ddn_rl.planners.search.PlanningInputError: model.planner.beam_width must be an integer >= 1, got 0
 """
 
 from __future__ import annotations
 
-import inspect
+import dataclasses
+from dataclasses import dataclass
 from typing import Any
 
 from ddn_rl.planners.beam import BeamPlanner
 from ddn_rl.planners.queue import QueuePlanner
 from ddn_rl.planners.search import PlanningInputError
+from ddn_rl.utils.config import ConfigError, build_config
 
-__all__ = ["PLANNERS", "build_planner", "planner_options"]
+__all__ = ["PLANNERS", "PLANNER_CONFIGS", "BeamPlannerConfig", "QueuePlannerConfig", "build_planner", "planner_options"]
 
-#: planner types by config name
+
+@dataclass
+class SearchConfig:
+    """The options every latent planner takes (:class:`~ddn_rl.planners.base.LatentMPCPlanner`)."""
+
+    beam_width: int = 20
+    expand_k: int | None = None
+    prior_weight: float = 0.0
+    expansion: str = "topk"
+    mode: str | None = None
+    score: str = "distance"
+    goal_term: str = "every"
+
+
+@dataclass
+class BeamPlannerConfig(SearchConfig):
+    """``model.planner`` with ``type: beam``: :class:`~ddn_rl.planners.BeamPlanner`."""
+
+    _target_: str = "ddn_rl.planners.beam.BeamPlanner"
+    chunk_size: Any = "auto"  # an integer >= 1, "auto" or null
+    workers: int | None = None
+
+
+@dataclass
+class QueuePlannerConfig(SearchConfig):
+    """``model.planner`` with ``type: queue``: :class:`~ddn_rl.planners.QueuePlanner`."""
+
+    _target_: str = "ddn_rl.planners.queue.QueuePlanner"
+    max_iterations: int | None = None
+    epsilon: float = 1e-5
+    threads: int | None = 1
+
+
+#: planner types by config name: their structured configs, and the classes those target by default
+PLANNER_CONFIGS = {"beam": BeamPlannerConfig, "queue": QueuePlannerConfig}
 PLANNERS = {"beam": BeamPlanner, "queue": QueuePlanner}
-_NOT_OPTIONS = {"self", "ddn", "horizon", "action_key"}
 
 
 def planner_options(type: str = "beam") -> list[str]:
-    """The option names a planner type accepts (its constructor's, plus ``type``)."""
-    if type not in PLANNERS:
-        raise PlanningInputError(f"model.planner.type: {type!r} is not one of {sorted(PLANNERS)}")
-    params = inspect.signature(PLANNERS[type].__init__).parameters
-    return sorted({*params} - _NOT_OPTIONS | {"type"})
+    """The option names a planner type accepts (its config's fields, plus ``type``)."""
+    if type not in PLANNER_CONFIGS:
+        raise PlanningInputError(f"model.planner.type: {type!r} is not one of {sorted(PLANNER_CONFIGS)}")
+    return sorted({f.name for f in dataclasses.fields(PLANNER_CONFIGS[type]) if not f.name.startswith("_")} | {"type"})
 
 
 def build_planner(ddn, horizon: int, type: str = "beam", prefix: str = "model.planner", **options: Any):
     """Build the ``type`` planner for ``ddn`` and ``horizon`` from config options (module docstring)."""
-    if type not in PLANNERS:
-        raise PlanningInputError(f"{prefix}.type: {type!r} is not one of {sorted(PLANNERS)}")
-    known = planner_options(type)
-    for key in options:
-        if key not in known:
-            raise PlanningInputError(
-                f"{prefix}.{key}: unknown option for a {type!r} planner; known options are {known}"
-            )
+    from hydra.errors import InstantiationException
+    from hydra.utils import instantiate
+
+    if type not in PLANNER_CONFIGS:
+        raise PlanningInputError(f"{prefix}.type: {type!r} is not one of {sorted(PLANNER_CONFIGS)}")
     try:
-        return PLANNERS[type](ddn, horizon, **options)
-    except PlanningInputError as err:
+        config = build_config(PLANNER_CONFIGS[type], options, prefix)
+    except ConfigError as err:
         message = str(err)
-        key = next((k for k in options if message.startswith(k)), None)
-        if key is None:
+        if ": unknown key" in message:
+            key = message.split(":", 1)[0]
+            message = f"{key}: unknown option for a {type!r} planner; known options are {planner_options(type)}"
+        raise PlanningInputError(message) from None
+    try:
+        return instantiate(config, ddn=ddn, horizon=horizon)
+    except InstantiationException as err:  # hydra wraps what the planner raised
+        cause = err.__cause__
+        if not isinstance(cause, PlanningInputError):
             raise
-        raise PlanningInputError(f"{prefix}.{message}") from None
+        message = str(cause)
+        if any(message.startswith(key) for key in options):
+            raise PlanningInputError(f"{prefix}.{message}") from None
+        raise cause from None

@@ -10,9 +10,10 @@ ablations are the same class registered with one architectural switch fixed:
 - ``ddn_no_t``: ``use_forward_dynamics=False``, P alone (a goal-conditioned RNN policy on expert actions);
 - ``ddn_no_p``: ``use_conjugate_dynamics=False``, T alone (its latent space collapses, as the paper reports).
 
-Config keys (``configs/model/<name>.yaml``): every :class:`~ddn_rl.modules.DDNConfig` field,
-``loss`` (the :class:`~ddn_rl.objectives.DDNLoss` options) and ``planner`` (passed as
-``build_planner(ddn, horizon, **planner)``). Unknown keys raise an error that names them.
+Config keys (``ddn_rl/conf/model/<name>.yaml``): the structured config :class:`DDNSystemConfig`, every
+:class:`~ddn_rl.modules.DDNConfig` field, ``loss`` (:class:`~ddn_rl.objectives.DDNLossConfig`) and
+``planner`` (checked by ``build_planner(ddn, horizon, **planner)`` against the planner type's config).
+Unknown keys and values of the wrong type raise an error that names them.
 
 Only the network's weights are in :meth:`state_dict` (the loss and the planners share its modules and
 own no parameters).
@@ -27,36 +28,30 @@ Examples:
     >>> build_system("ddn", obs_dim=6, num_actions=4, horizon=2, config={"latent_dims": 8})
     Traceback (most recent call last):
     ...
-    ValueError: model: unknown key(s) ['latent_dims']; ...
+    ddn_rl.utils.config.ConfigError: model.latent_dims: unknown key; known keys are ['activation', ...]
 """
 
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass, field
 from typing import Any, ClassVar, Mapping
 
 import torch
 
 from ddn_rl.modules.ddn import DDNConfig, DualDynamicsNetwork
+from ddn_rl.objectives.ddn import DDNLossConfig
 from ddn_rl.systems.base import PlanningSystem, register_system
+from ddn_rl.utils.config import build_config, config_dict
 
-_SECTIONS = ("loss", "planner")
 
+@dataclass
+class DDNSystemConfig(DDNConfig):
+    """A DDN system's ``model`` section: the architecture, ``loss`` and ``planner`` (the planner's options,
+    kept as given: ``type`` chooses which structured config checks them)."""
 
-def _plain(mapping: Any) -> dict:
-    """A dict (omegaconf nodes are converted) with only JSON-able values."""
-    if mapping is None:
-        return {}
-    if not isinstance(mapping, dict) and hasattr(mapping, "items"):
-        try:
-            from omegaconf import OmegaConf
-
-            mapping = OmegaConf.to_container(mapping, resolve=True)
-        except (ImportError, ValueError):
-            mapping = dict(mapping.items())
-    if not isinstance(mapping, dict):
-        raise ValueError(f"expected a mapping, got {type(mapping).__name__}")
-    return dict(mapping)
+    loss: DDNLossConfig = field(default_factory=DDNLossConfig)
+    planner: dict[str, Any] = field(default_factory=dict)
 
 
 @register_system("ddn")
@@ -72,35 +67,26 @@ class DDNSystem(PlanningSystem):
         super().__init__(obs_dim, num_actions, horizon, config)
         from ddn_rl.objectives.ddn import DDNLoss
 
-        raw = _plain(config)
-        name = raw.pop("name", self.system_name)
-        if name != self.system_name:
-            raise ValueError(f"model.name: {name!r} does not match the system {self.system_name!r}")
-        loss_cfg = _plain(raw.pop("loss", None))
-        planner_cfg = _plain(raw.pop("planner", None))
-        arch_keys = {f.name for f in dataclasses.fields(DDNConfig)} - {"name"}
-        unknown = sorted(set(raw) - arch_keys)
-        if unknown:
-            raise ValueError(
-                f"model: unknown key(s) {unknown}; known keys are {sorted(arch_keys | set(_SECTIONS))}"
-            )
+        cfg = build_config(DDNSystemConfig, {"name": self.system_name, **self.config}, "model")
+        if cfg.name != self.system_name:
+            raise ValueError(f"model.name: {cfg.name!r} does not match the system {self.system_name!r}")
         for key, value in self.fixed.items():
-            if key in raw and raw[key] != value:
+            if key in self.config and getattr(cfg, key) != value:
                 raise ValueError(
-                    f"model.{key}: the {self.system_name} system fixes it to {value!r} (got {raw[key]!r}); "
+                    f"model.{key}: the {self.system_name} system fixes it to {value!r} (got {getattr(cfg, key)!r}); "
                     f"use model=ddn to change it"
                 )
-            raw[key] = value
-        arch = DDNConfig(name=self.system_name, **raw)
+            setattr(cfg, key, value)
+        arch = DDNConfig(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(DDNConfig)})
         self.ddn = DualDynamicsNetwork(obs_dim, num_actions, arch)
-        objective = DDNLoss.from_mapping(self.ddn, loss_cfg)
+        objective = DDNLoss(self.ddn, **config_dict(cfg.loss))
         # not registered as submodules: they share the network's parameters and own none
         self.__dict__["objective"] = objective
         self.__dict__["_planners"] = {}
         self.__dict__["_walkthrough"] = None
         arch_dict = arch.to_dict()
         arch_dict.pop("name")
-        self.config = {**arch_dict, "loss": objective.options(), "planner": planner_cfg}
+        self.config = {**arch_dict, "loss": objective.options(), "planner": dict(cfg.planner)}
         self.planner()  # built now so that a bad model.planner key fails at construction
 
     # training --------------------------------------------------------------------------------
@@ -149,7 +135,7 @@ class DDNSystem(PlanningSystem):
         from ddn_rl.planners import build_planner
         from ddn_rl.planners.factory import PLANNERS, planner_options
 
-        options = _plain(options)
+        options = dict(build_config(DDNSystemConfig, {"planner": options}, prefix.rsplit(".", 1)[0]).planner)
         merged = {**self.config["planner"], **options}
         kind = merged.get("type", "beam")
         if kind in PLANNERS:  # options the new type does not take (e.g. the beam's chunk_size) do not carry over

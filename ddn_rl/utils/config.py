@@ -70,7 +70,7 @@ def _message(err, prefix: str, key: str | None) -> str:
     where = f"{prefix}.{full_key}" if full_key else prefix
     if isinstance(err, ConfigKeyError):
         node = getattr(err, "object_type", None)
-        known = sorted(f.name for f in dataclasses.fields(node)) if dataclasses.is_dataclass(node) else None
+        known = sorted(f.name for f in dataclasses.fields(node) if not f.name.startswith("_")) if dataclasses.is_dataclass(node) else None
         return f"{where}: unknown key" + (f"; known keys are {known}" if known is not None else "")
     text = (getattr(err, "msg", None) or str(err)).strip().splitlines()
     return f"{where}: {text[0] if text else type(err).__name__}"
