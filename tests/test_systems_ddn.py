@@ -44,7 +44,7 @@ def test_config_is_resolved_json_and_rebuilds_the_same_architecture():
 def test_unknown_and_conflicting_keys_are_named():
     with pytest.raises(ValueError, match=r"model\.latent_size: unknown key; known keys are \['activation', "):
         build("ddn", latent_size=4)
-    with pytest.raises(ValueError, match=r"model\.loss\.alfa: unknown key; known keys are \['action_input', "):
+    with pytest.raises(ValueError, match=r"model\.loss\.alfa: unknown key; known keys are \['action_contrast_negatives', "):
         build("ddn", loss={"alfa": 1.0})
     with pytest.raises(ValueError, match="model.planner.beam_widht"):
         build("ddn", planner={"beam_widht": 2})
