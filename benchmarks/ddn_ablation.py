@@ -64,6 +64,7 @@ def main(argv=None):
     import torch
 
     torch.set_num_threads(args.threads)
+    from ddn_rl.conf import model_config_path
     from ddn_rl.data.curation import CurationConfig
     from ddn_rl.data.dataset import CrossTaskPlanning
     from ddn_rl.evaluation.evaluate import collect_plans, evaluate_planning
@@ -73,7 +74,7 @@ def main(argv=None):
 
     config = CurationConfig(features=args.features)
     data = {s: CrossTaskPlanning(s, horizon=args.horizon, config=config, batch_size=256) for s in ("train", "val", args.split)}
-    model = yaml.safe_load(Path("configs/model", f"{args.system}.yaml").read_text())
+    model = yaml.safe_load(model_config_path(args.system).read_text())
     model.pop("name")
     model.update(parse_kv(args.model))
     model["loss"] = {**model.get("loss", {}), **parse_kv(args.loss)}

@@ -12,7 +12,7 @@ defaults:
 horizons: [3]
 seeds: [0, 1, 2]
 systems: [random, retrieval, ddn_no_t, ddn, diffusion]   # every system that can replan
-# {system: {key: value}} merged into configs/model/<system>.yaml. The diffusion planner is also trained on
+# {system: {key: value}} merged into ddn_rl/conf/model/<system>.yaml. The diffusion planner is also trained on
 # suffixes of the windows here, so it has seen the shorter plans it is asked for after each step.
 model_overrides:
   diffusion: {suffix_prob: 0.5}

@@ -16,7 +16,7 @@ planning_systems: [random, retrieval, wltdo, uaaa, upn, diffusion, ddn_no_p, ddn
 # Table 2 rows (systems in both lists are trained once per horizon and seed)
 walkthrough_systems: [random, retrieval, visual_ordering, causal_infogan, ddn_no_t, ddn_no_p, ddn_paper, ddn]
 
-# {system: {key: value}} merged into configs/model/<system>.yaml
+# {system: {key: value}} merged into ddn_rl/conf/model/<system>.yaml
 model_overrides: {}
 
 # the same optimisation for every trainable system (configs/optim/default.yaml, changed here) ...
@@ -54,6 +54,8 @@ data_overrides:
   uaaa: {keep_frames: true}
 
 hydra:
+  searchpath:           # the model presets and structured configs the package ships (ddn_rl/conf)
+    - pkg://ddn_rl.conf
   run:
     dir: outputs/compare/${now:%Y-%m-%d_%H-%M-%S-%f}
   job:

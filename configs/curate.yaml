@@ -10,6 +10,8 @@ progress: true          # tqdm bar while curating
 count_only: false       # print the window counts per split from the annotations alone (no features, no cache)
 
 hydra:
+  searchpath:           # the model presets and structured configs the package ships (ddn_rl/conf)
+    - pkg://ddn_rl.conf
   run:
     dir: outputs/curate/T${horizon}/${now:%Y-%m-%d_%H-%M-%S-%f}
   job:

@@ -34,6 +34,8 @@ planner:                # override the checkpoint's model.planner for this evalu
   mode: null            #   ddn | no_t | no_p
 
 hydra:
+  searchpath:           # the model presets and structured configs the package ships (ddn_rl/conf)
+    - pkg://ddn_rl.conf
   run:
     dir: outputs/evaluate/${now:%Y-%m-%d_%H-%M-%S-%f}
   job:

@@ -52,6 +52,8 @@ eval:
   batch_size: 256
 
 hydra:
+  searchpath:           # the model presets and structured configs the package ships (ddn_rl/conf)
+    - pkg://ddn_rl.conf
   run:
     dir: outputs/policy_in_latent_env/T${horizon}/${now:%Y-%m-%d_%H-%M-%S-%f}
   job:

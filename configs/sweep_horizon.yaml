@@ -12,7 +12,7 @@ horizons: [3, 4, 5, 6]
 systems: [ddn, retrieval]
 # null, not {}: a command-line mapping (`'checkpoints={ddn: {3: path}}'`) then replaces it; an empty {} is a
 # closed struct node hydra refuses to add keys to ("Key 'ddn' is not in struct")
-model_overrides: null   # {system: {key: value}} merged into configs/model/<system>.yaml
+model_overrides: null   # {system: {key: value}} merged into ddn_rl/conf/model/<system>.yaml
 checkpoints: null       # {system: {T: path}}: load these instead of training
 epochs: 25              # per trainable system and horizon
 batch_size: 256
@@ -24,6 +24,8 @@ n_resamples: 1000
 progress: true
 
 hydra:
+  searchpath:           # the model presets and structured configs the package ships (ddn_rl/conf)
+    - pkg://ddn_rl.conf
   run:
     dir: outputs/sweep_horizon/${now:%Y-%m-%d_%H-%M-%S-%f}
   job:

@@ -2,7 +2,7 @@
 # (docs/training.md lists every key; the paper's schedule is `epochs=200`.)
 defaults:
   - data: default       # curation options (configs/data/default.yaml) + data.cache_root
-  - model: ddn          # ddn | ddn_paper | ddn_no_t | ddn_no_p | any baseline of configs/model/
+  - model: ddn          # ddn | ddn_paper | ddn_no_t | ddn_no_p | any baseline of ddn_rl/conf/model/
   - optim: default      # Adam 1e-4, ReduceLROnPlateau(0.5, 5), model selection, early stopping
   - logger: wandb       # wandb (offline by default) | csv | none
   - override hydra/help: recipe   # --help lists only this recipe's groups
@@ -19,6 +19,8 @@ threads: null           # torch intra-op threads; null = torch's default (one pe
                         # other jobs share, threads=1 avoids OpenMP oversubscription (much faster then)
 
 hydra:
+  searchpath:           # the model presets and structured configs the package ships (ddn_rl/conf)
+    - pkg://ddn_rl.conf
   run:                  # microseconds: runs started together get their own directories; a run also
                         # locks its directory (run.lock, docs/reliability.md) and refuses another run's
     dir: outputs/train/${model.name}-T${horizon}/${now:%Y-%m-%d_%H-%M-%S-%f}

@@ -18,13 +18,13 @@ from typing import Any, Mapping
 
 from omegaconf import OmegaConf
 
-#: the repository's configs/ folder (recipes and the pipeline read model configs from it)
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 
+def model_config(name: str, overrides: Mapping[str, Any] | None = None, config_dir: Path | None = None) -> dict:
+    """The packaged ``ddn_rl/conf/model/<name>.yaml`` (or ``<config_dir>/model/<name>.yaml``) without its
+    ``name`` key, merged with ``overrides``."""
+    from ddn_rl.conf import model_config_path
 
-def model_config(name: str, overrides: Mapping[str, Any] | None = None, config_dir: Path = CONFIG_DIR) -> dict:
-    """``configs/model/<name>.yaml`` without its ``name`` key, merged with ``overrides``."""
-    path = Path(config_dir) / "model" / f"{name}.yaml"
+    path = model_config_path(name) if config_dir is None else Path(config_dir) / "model" / f"{name}.yaml"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no model config for system {name!r}")
     base = OmegaConf.to_container(OmegaConf.load(path), resolve=True) or {}

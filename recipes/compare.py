@@ -1,7 +1,7 @@
 """Compare every system of the paper on the same data and seeds: Table 1 (planning) and Table 2 (walkthrough).
 
 For each horizon in ``horizons`` and each seed in ``seeds``, every system in ``planning_systems`` ∪
-``walkthrough_systems`` is built from ``configs/model/<name>.yaml`` (+ ``model_overrides.<name>``),
+``walkthrough_systems`` is built from ``ddn_rl/conf/model/<name>.yaml`` (+ ``model_overrides.<name>``),
 fitted and trained by :func:`ddn_rl.training.train_system` on the training split (model selection on
 the validation split: by success rate for systems that plan, by walkthrough pairwise accuracy for the
 walkthrough-only ones), and scored on the test split:
@@ -58,7 +58,6 @@ warnings.filterwarnings("ignore", message=".*inherits from WeightUpdaterBase is 
 
 log = logging.getLogger("compare")
 
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 PLANNING_METRICS = ("success_rate", "mean_accuracy", "miou")
 UNCERTAINTY_METRICS = ("mode_precision", "mode_recall", "kl", "nll")
 WALKTHROUGH_METRICS = ("hamming_distance", "pairwise_accuracy")
@@ -86,7 +85,7 @@ def as_dict(node: Any) -> Any:
 
 
 def model_config(cfg: DictConfig, name: str, seed: int, snapshot: Mapping | None = None) -> dict:
-    """``configs/model/<name>.yaml`` without ``name``, updated with ``model_overrides.<name>``.
+    """``ddn_rl/conf/model/<name>.yaml`` without ``name``, updated with ``model_overrides.<name>``.
 
     ``snapshot`` (from :func:`model_configs`) holds the files as read at the start of a comparison, so
     a file edited while a long comparison runs cannot change the later runs.
@@ -98,7 +97,7 @@ def model_config(cfg: DictConfig, name: str, seed: int, snapshot: Mapping | None
         return merged
     from ddn_rl.pipeline import model_config as read_model_config
 
-    merged = read_model_config(name, as_dict(cfg.model_overrides.get(name, None)) or {}, CONFIG_DIR)
+    merged = read_model_config(name, as_dict(cfg.model_overrides.get(name, None)) or {})
     if name in SEEDED_SAMPLERS:
         merged["seed"] = int(seed)  # a different random stream per seed
     return merged

@@ -82,7 +82,7 @@ def make_system(cfg: DictConfig, train, device):
     model = OmegaConf.to_container(cfg.model, resolve=True)
     name = model.pop("name", None)
     if not name:
-        raise ValueError("model.name: missing (configs/model/<name>.yaml must set it)")
+        raise ValueError("model.name: missing (ddn_rl/conf/model/<name>.yaml must set it)")
     return build_system(name, train.obs_dim, train.num_actions, cfg.horizon, config=model).to(device)
 
 

@@ -23,7 +23,7 @@ from ddn_rl.baselines.retrieval import best_assignment, nearest_neighbours
 from ddn_rl.baselines.uaaa import viterbi_last_state
 from ddn_rl.systems import build_system
 
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs" / "model"
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "ddn_rl" / "conf" / "model"
 BASELINES = ("random", "retrieval", "wltdo", "uaaa", "upn", "diffusion", "visual_ordering", "causal_infogan")
 TRAINABLE_PLANNERS = ("wltdo", "uaaa", "upn", "diffusion")
 WALKTHROUGH = ("random", "retrieval", "visual_ordering", "causal_infogan")

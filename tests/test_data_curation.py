@@ -44,6 +44,7 @@ def _load(out, split):
 # ---- options ---------------------------------------------------------------------------------------------
 def test_default_yaml_lists_every_option_with_the_dataclass_defaults():
     data = yaml.safe_load((CONFIGS / "data" / "default.yaml").read_text())
+    assert data.pop("defaults") == ["base", "_self_"]  # hydra's data/base: DataConfig, the structured config
     fields = {f.name: f.default for f in dataclasses.fields(CurationConfig)}
     assert set(data) == set(fields) | {"cache_root"}
     assert {k: data[k] for k in fields} == fields

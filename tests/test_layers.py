@@ -9,7 +9,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "ddn_rl"
 
 #: bottom to top: a layer imports only layers before it (ddn_rl/__init__ and _registration, the entry points, anything)
 LAYERS = ["utils", "metrics", "data", "modules", "envs", "objectives", "planners", "systems", "baselines",
-          "evaluation", "training", "pipeline"]
+          "evaluation", "training", "conf", "pipeline"]
 
 
 def _modules() -> dict[str, Path]:

@@ -107,7 +107,7 @@ def test_set_planner_replans_the_same_weights():
 
 
 def test_model_configs_of_the_default_and_the_paper_preset():
-    """configs/model/ddn.yaml (this project's default) and ddn_paper.yaml (the paper) build and differ where documented."""
+    """ddn_rl/conf/model/ddn.yaml (this project's default) and ddn_paper.yaml (the paper) build and differ where documented."""
     from ddn_rl.pipeline import model_config
 
     default, paper = model_config("ddn"), model_config("ddn_paper")

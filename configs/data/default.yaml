@@ -1,6 +1,13 @@
 # Curation options (ddn_rl.data.curation.CurationConfig; docs/data.md explains each and its default).
 # Every field is here; other data presets (data=pdpp, data=schema, data=plate, data=random, data=real) start from
-# this file and override a few. Recipes read it as `data:` with CurationConfig.from_mapping(cfg.data).
+# this file and override a few. Hydra checks it against its structured config, data/base
+# (ddn_rl.data.curation.DataConfig, registered by ddn_rl.conf): a key it lacks or a value of the wrong type is
+# refused while the config is composed. Recipes build the curation options with
+# build_config(CurationConfig, cfg.data, "data", ignore=NON_CURATION_KEYS) (the values are checked there).
+defaults:
+  - base
+  - _self_
+
 annotations_root: null    # CrossTask release root (official layout); null = the copy vendored in ddn_rl/assets
 split: pdpp               # pdpp (1,943/805 video lists) | plate (2,200/340) | random (seeded 70/30 by video)
 split_seed: 0             # seed of the random split and of the validation carve-out

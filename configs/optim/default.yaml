@@ -1,5 +1,9 @@
 # Paper defaults: Adam lr 1e-4, ReduceLROnPlateau(factor 0.5, patience 5) on the validation loss.
-# (epochs and batch_size are top-level keys of train.yaml)
+# Hydra checks it against its structured config, optim/base (ddn_rl.training.optim.TrainingConfig).
+defaults:
+  - base
+  - _self_
+
 name: adam               # adam | adamw
 lr: 1.0e-4
 weight_decay: 0.0
@@ -16,3 +20,4 @@ val_batch_size: 256
 selection: [success_rate, mean_accuracy]   # best checkpoint: lexicographic; "-loss" = lowest loss
 steps_per_epoch: null    # default: ceil(train windows / batch_size), one pass
 find_unused_parameters: false  # DDP only: true for systems with parameters a step may not use
+epochs: ${oc.select:epochs,200}  # the recipe's top-level `epochs` (train.yaml, sweep_horizon.yaml); compare.yaml sets it here

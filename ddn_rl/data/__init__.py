@@ -47,7 +47,7 @@ _LAZY = {
     "StandinFeatureSource": "standin",
     "StandinV2FeatureSource": "standin_v2",
     "CurationConfig": "curation",
-    "ConfigError": "curation",
+    "ConfigError": "curation",  # (defined in ddn_rl.utils.config)
     "curate": "curation",
     "format_report": "curation",
     "CrossTaskPlanning": "dataset",

@@ -325,7 +325,7 @@ class CurationConfig:
 
 @dataclass
 class DataConfig(CurationConfig):
-    """The recipes' ``data`` section (``configs/data/*.yaml``, hydra's ``data/schema``): every curation option
+    """The recipes' ``data`` section (``configs/data/*.yaml``, hydra's ``data/base``): every curation option
     and ``cache_root``, where the curated datasets are cached (``null``: ``$DDN_RL_CACHE`` or
     ``~/.cache/ddn_rl``; not a curation option, so not part of the cache key). The library builds the
     curation options alone: ``build_config(CurationConfig, cfg.data, "data", ignore=NON_CURATION_KEYS)``."""

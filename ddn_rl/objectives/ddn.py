@@ -52,7 +52,7 @@ each is worth is measured in docs/results.md):
 - ``loss_latent_reg`` (``latent_reg_weight``): :func:`variance_covariance_penalty` on the encoded
   states, an anti-collapse term that lets T's loss carry weight (``alpha``) without shrinking f.
 
-Options where the paper is ambiguous (the defaults of ``configs/model/ddn.yaml`` were measured on the
+Options where the paper is ambiguous (the defaults of ``ddn_rl/conf/model/ddn.yaml`` were measured on the
 validation split: docs/results.md):
 
 - ``action_input``: what T receives as the action: ``"soft"`` (the expected embedding under P's
@@ -110,7 +110,7 @@ STATE_INPUT_ALIASES = {"observed": "observed_start"}
 @dataclass
 class DDNLossConfig:
     """The options of :class:`DDNLoss` as a structured config (the ``model.loss`` section of a DDN model
-    config; the defaults are the constructor's, which ``configs/model/ddn.yaml`` overrides). Keys and
+    config; the defaults are the constructor's, which ``ddn_rl/conf/model/ddn.yaml`` overrides). Keys and
     types are checked when a model config is built; the values by the loss itself."""
 
     alpha: float = 0.001

@@ -183,7 +183,7 @@ class DDNSystem(PlanningSystem):
 @register_system("ddn_paper")
 class DDNPaper(DDNSystem):
     """DDN as the paper states it: Fig. 2c training (P's predicted states and actions through T) and
-    beams ranked by the distance to the goal alone (``configs/model/ddn_paper.yaml``); its own row
+    beams ranked by the distance to the goal alone (``ddn_rl/conf/model/ddn_paper.yaml``); its own row
     beside the default ``ddn`` in every table."""
 
 

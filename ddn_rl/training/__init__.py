@@ -1,10 +1,32 @@
 """Training: the epoch loop shared by the recipes, checkpoints, logging, distributed helpers, seeding.
 
 ``from ddn_rl.training import train_system`` is the entry point (see :mod:`ddn_rl.training.loop`);
-checkpoints are in :mod:`ddn_rl.training.checkpoint` (``save_checkpoint``, ``load_checkpoint``,
-``load_system``).
+the ``optim`` section is :mod:`ddn_rl.training.optim`; checkpoints are in
+:mod:`ddn_rl.training.checkpoint` (``save_checkpoint``, ``load_checkpoint``, ``load_system``).
+Importing this package imports no torch: the names below load their module on first use (so the
+``optim`` structured config registers with hydra without torch).
 """
 
-from ddn_rl.training.loop import OPTIM_DEFAULTS, TrainResult, evaluate_windows, resolve_optim, train_system
+from __future__ import annotations
 
-__all__ = ["OPTIM_DEFAULTS", "TrainResult", "evaluate_windows", "resolve_optim", "train_system"]
+import importlib
+
+_LAZY = {
+    "OPTIM_DEFAULTS": "loop",
+    "TrainResult": "loop",
+    "evaluate_windows": "loop",
+    "train_system": "loop",
+    "resolve_optim": "optim",
+}
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return __all__

@@ -1,7 +1,7 @@
 """The ``optim`` section: its structured config, and the optimiser and scheduler it describes.
 
 :class:`OptimConfig` is the ``optim`` group of the recipes (``configs/optim/*.yaml`` extend hydra's
-``optim/schema``, this dataclass); :class:`TrainingConfig` adds ``epochs`` (a top-level key of
+``optim/base``, :class:`TrainingConfig`); :class:`TrainingConfig` adds ``epochs`` (a top-level key of
 ``train.yaml``), which is what :func:`~ddn_rl.training.loop.train_system` takes. Keys and types are
 checked by OmegaConf (:func:`~ddn_rl.utils.config.build_config`), ranges and choices by
 ``__post_init__``; every refusal names ``optim.<key>``.
