@@ -109,9 +109,9 @@ def test_text_and_malformed_files_named_pt_are_refused_in_one_line(tmp_path):
 
 def _kill_while_copying_best(run_dir: str) -> None:
     """Run in a subprocess: train, and SIGKILL this process in the middle of the second copy to best.pt."""
-    import ddn_rl.training.loop as loop
+    import ddn_rl.training.resume as resume
 
-    real, calls = loop._atomic_copy, []
+    real, calls = resume.atomic_copy, []
 
     def copy(src, dst):
         calls.append(dst)
@@ -120,7 +120,7 @@ def _kill_while_copying_best(run_dir: str) -> None:
             os.kill(os.getpid(), signal.SIGKILL)
         real(src, dst)
 
-    loop._atomic_copy = copy
+    resume.atomic_copy = copy
     system, train, val = make_run()
     train_system(system, train, val, OPTIM, run_dir, progress=False, seed=3)
 
