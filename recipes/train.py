@@ -6,10 +6,12 @@
     torchrun --nproc_per_node=2 recipes/train.py             # DistributedDataParallel (gloo on CPU)
     python recipes/train.py resume=outputs/train/ddn-T3/<run>/checkpoints/last.pt
 
-The recipe reads top to bottom as the method: curate (or load) the data, build the system, the
-logger, train with validation-driven scheduling and model selection, and write ``results.json``
-(config, curation report, feature source, validation metrics of the selected checkpoint, checkpoint
-paths) last, atomically, in the run directory. See docs/training.md.
+The recipe reads top to bottom as the method, as TorchRL's sota-implementations do: the factories
+(the data, the system, the logger), then :func:`train`, the optimiser, the update step and the
+epoch loop (the checkpoints, the resume, the validation and the model selection are the steps of a
+:class:`~ddn_rl.training.loop.TrainingRun`), and ``results.json`` (config, curation report, feature
+source, validation metrics of the selected checkpoint, checkpoint paths) last, atomically, in the run
+directory. See docs/training.md.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ warnings.filterwarnings("ignore", message=".*inherits from WeightUpdaterBase is 
 log = logging.getLogger("train")
 
 
+# ---- factories -------------------------------------------------------------------------------------
 def set_threads(threads) -> None:
     """``threads``: torch's intra-op threads (null: torch's default, one per core)."""
     if threads is None:
@@ -47,12 +50,37 @@ def set_threads(threads) -> None:
     torch.set_num_threads(threads)
 
 
+def check_options(cfg: DictConfig) -> dict:
+    """The top-level integers and the resolved ``optim`` section, refused (naming the key) before the data."""
+    from ddn_rl.training.optim import resolve_optim
+    from ddn_rl.utils.config import ConfigError
+
+    for key in ("seed", "batch_size", "epochs"):
+        if isinstance(cfg[key], bool) or not isinstance(cfg[key], int) or cfg[key] < (1 if key == "batch_size" else 0):
+            raise ValueError(f"{key}: expected an integer >= {1 if key == 'batch_size' else 0}, got {cfg[key]!r}")
+    optim = resolve_optim(cfg.optim)
+    if optim["epochs"] != cfg.epochs:
+        raise ConfigError(f"optim.epochs: {optim['epochs']} differs from epochs={cfg.epochs}; set epochs= (train.yaml's key) alone")
+    return optim
+
+
+def make_resume_path(resume):
+    if resume in (None, ""):
+        return None
+    path = Path(hydra.utils.to_absolute_path(str(resume)))
+    if path.is_dir():
+        path = path / "checkpoints" / "last.pt"
+    if not path.is_file():
+        raise FileNotFoundError(f"resume: no checkpoint at {path}")
+    return path
+
+
 def make_datasets(cfg: DictConfig, ctx):
     """The train split (this rank's shard) and the validation split; the test split is never opened."""
     from ddn_rl.data.curation import NON_CURATION_KEYS, CurationConfig
-    from ddn_rl.utils.config import build_config
     from ddn_rl.data.dataset import CrossTaskPlanning
     from ddn_rl.training.distributed import barrier
+    from ddn_rl.utils.config import build_config
 
     curation = build_config(CurationConfig, cfg.data, "data", ignore=NON_CURATION_KEYS)
     root = cfg.data.get("cache_root")
@@ -86,25 +114,99 @@ def make_system(cfg: DictConfig, train, device):
     return build_system(name, train.obs_dim, train.num_actions, cfg.horizon, config=model).to(device)
 
 
-def make_resume_path(resume):
-    if resume in (None, ""):
-        return None
-    path = Path(hydra.utils.to_absolute_path(str(resume)))
-    if path.is_dir():
-        path = path / "checkpoints" / "last.pt"
-    if not path.is_file():
-        raise FileNotFoundError(f"resume: no checkpoint at {path}")
+def make_run_logger(cfg: DictConfig, system, train, run_dir: Path, resolved: dict):
+    """The experiment logger (rank 0; None with logger=none), in this run's group (or its -m sweep's),
+    with the curation report."""
+    from ddn_rl.training.dashboard import log_curation_report
+    from ddn_rl.training.logging import current_run_group, make_logger
+
+    logger = make_logger(cfg.logger, run_dir, f"{system.system_name}_T{cfg.horizon}", config=resolved,
+                         group=current_run_group(run_dir))  # this run, or its -m sweep
+    log_curation_report(logger, train.report)
+    return logger
+
+
+# ---- the method ------------------------------------------------------------------------------------
+def train(system, train_data, val_data, optim: dict, run_dir: Path, *, logger=None, resume=None, seed: int = 0,
+          progress: bool = True):
+    """Optimise the sum of the ``loss_*`` entries of ``system.loss(batch)`` (DDN: ``α·L_T + L_P``, docs/training.md)
+    over epochs of batches, validating, selecting and checkpointing after each epoch."""
+    import torch
+
+    from ddn_rl.training.distributed import wrap_data_parallel
+    from ddn_rl.training.loop import TrainingRun, loss_sum
+    from ddn_rl.training.optim import make_optimizer, make_scheduler
+
+    run = TrainingRun(system, train_data, val_data, optim, run_dir, logger=logger, resume=resume, seed=seed, progress=progress)
+    if not system.trainable:  # e.g. retrieval: fitted, validated and checkpointed once
+        return run.evaluate_untrained()
+    optimizer = make_optimizer(system.parameters(), run.cfg)   # Adam (AdamW), lr 1e-4
+    scheduler = make_scheduler(optimizer, run.cfg)             # ReduceLROnPlateau on the validation loss
+    run.start(optimizer, scheduler)                            # sampling streams; a resumed run's state
+    model = wrap_data_parallel(system, find_unused_parameters=run.cfg["find_unused_parameters"])
+    grad_clip = run.cfg["grad_clip"]
+
+    def update(batch):
+        entries = model(batch)  # system.loss(batch): the loss_* entries and diagnostics
+        loss = loss_sum(entries)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if grad_clip is not None:
+            torch.nn.utils.clip_grad_norm_([p for group in optimizer.param_groups for p in group["params"]], grad_clip)
+        optimizer.step()
+        entries["loss"] = loss
+        return entries
+
+    for _epoch in run.epochs():      # from a resumed run's next epoch; stops early after optim.early_stopping
+        system.train()
+        for batch in run.batches():  # one pass over the training windows (optim.steps_per_epoch)
+            run.record(update(batch))
+        run.end_epoch()              # validate (calibrate, plan every window, schedule, select); last.pt, best.pt
+    return run.finish()
+
+
+# ---- the run ---------------------------------------------------------------------------------------
+def write_results(run_dir: Path, cfg: DictConfig, resolved: dict, system, train_data, result, timing: dict, ctx, device,
+                  resume) -> Path:
+    """``results.json``, last (its presence means "complete"), and the summary lines."""
+    from ddn_rl.utils.io import atomic_write_json
+
+    checkpoint = result.best_checkpoint or result.last_checkpoint
+    results = {
+        "config": resolved,
+        "system": system.system_name,
+        "horizon": int(cfg.horizon),
+        "feature_source": train_data.feature_source,
+        "data_report": train_data.report,
+        "val_metrics": result.val_metrics,
+        "best_epoch": result.best_epoch,
+        "epochs_run": len(result.history),
+        "checkpoint": str(checkpoint) if checkpoint else None,
+        "last_checkpoint": str(result.last_checkpoint) if result.last_checkpoint else None,
+        "history": result.history,
+        "world_size": ctx.world_size,
+        "device": str(device),
+        "resumed_from": str(resume) if resume else None,
+        "timing_s": timing,
+    }
+    path = atomic_write_json(run_dir / "results.json", results)
+    m, nan = result.val_metrics, float("nan")
+    if getattr(system, "supports_planning", True):
+        scores = f"SR {m.get('success_rate', nan):.4f}  mAcc {m.get('mean_accuracy', nan):.4f}  mIoU {m.get('miou', nan):.4f}"
+    else:  # walkthrough-only: validated by ordering shuffled clips
+        scores = f"walkthrough Hamming {m.get('hamming_distance', nan):.4f}  pairwise acc {m.get('pairwise_accuracy', nan):.4f}"
+    print(f"{system.system_name} T={cfg.horizon} ({train_data.feature_source} features), validation "
+          f"(epoch {result.best_epoch}): {scores}")
+    print(f"checkpoint: {checkpoint}")
+    print(f"results: {path}")
     return path
 
 
 def run(cfg: DictConfig) -> Path | None:
-    from ddn_rl.training import resolve_optim, train_system
     from ddn_rl.training.distributed import init_distributed, shutdown_distributed
-    from ddn_rl.training.dashboard import log_curation_report
-    from ddn_rl.training.logging import close_logger, current_run_group, make_logger
+    from ddn_rl.training.logging import close_logger
     from ddn_rl.training.rundir import claim_run_dir
     from ddn_rl.training.seeding import seed_everything
-    from ddn_rl.utils.io import atomic_write_json
     from ddn_rl.utils.recipe import make_device
 
     t_start = time.perf_counter()
@@ -118,62 +220,29 @@ def run(cfg: DictConfig) -> Path | None:
         resume = make_resume_path(cfg.resume)
         if ctx.is_main:  # this run owns its directory (already claimed by the hydra callback: a no-op then)
             lock = claim_run_dir(run_dir, resolved, resume=resume)
-        for key in ("seed", "batch_size", "epochs"):
-            if isinstance(cfg[key], bool) or not isinstance(cfg[key], int) or cfg[key] < (1 if key == "batch_size" else 0):
-                raise ValueError(f"{key}: expected an integer >= {1 if key == 'batch_size' else 0}, got {cfg[key]!r}")
-        resolve_optim({**OmegaConf.to_container(cfg.optim, resolve=True), "epochs": int(cfg.epochs)})  # fail before the data
+        optim = check_options(cfg)  # fail before the data
         seed_everything(int(cfg.seed))
         t0 = time.perf_counter()
-        train, val = make_datasets(cfg, ctx)
+        train_data, val_data = make_datasets(cfg, ctx)
         data_s = time.perf_counter() - t0
-        system = make_system(cfg, train, device)
+        system = make_system(cfg, train_data, device)
         logger = None
         if ctx.is_main:
             log.info("%s on %s: %d train / %d val windows, obs_dim %d, %d actions, features %s; run dir %s",
-                     system.system_name, device, train.num_windows, val.num_windows, train.obs_dim,
-                     train.num_actions, train.feature_source, run_dir)
-            logger = make_logger(cfg.logger, run_dir, f"{system.system_name}_T{cfg.horizon}", config=resolved,
-                                 group=current_run_group(run_dir))  # this run, or its -m sweep
-            log_curation_report(logger, train.report)
+                     system.system_name, device, train_data.num_windows, val_data.num_windows, train_data.obs_dim,
+                     train_data.num_actions, train_data.feature_source, run_dir)
+            logger = make_run_logger(cfg, system, train_data, run_dir, resolved)
         try:
-            optim = {**OmegaConf.to_container(cfg.optim, resolve=True), "epochs": int(cfg.epochs)}
             t1 = time.perf_counter()
-            result = train_system(system, train, val, optim, run_dir, logger=logger, resume=resume,
-                                  seed=int(cfg.seed), progress=bool(cfg.progress))
+            result = train(system, train_data, val_data, optim, run_dir, logger=logger, resume=resume,
+                           seed=int(cfg.seed), progress=bool(cfg.progress))
             train_s = time.perf_counter() - t1
         finally:
             close_logger(logger)
         if not ctx.is_main:
             return None
-        checkpoint = result.best_checkpoint or result.last_checkpoint
-        results = {
-            "config": resolved,
-            "system": system.system_name,
-            "horizon": int(cfg.horizon),
-            "feature_source": train.feature_source,
-            "data_report": train.report,
-            "val_metrics": result.val_metrics,
-            "best_epoch": result.best_epoch,
-            "epochs_run": len(result.history),
-            "checkpoint": str(checkpoint) if checkpoint else None,
-            "last_checkpoint": str(result.last_checkpoint) if result.last_checkpoint else None,
-            "history": result.history,
-            "world_size": ctx.world_size,
-            "device": str(device),
-            "resumed_from": str(resume) if resume else None,
-            "timing_s": {"data": data_s, "train": train_s, "total": time.perf_counter() - t_start},
-        }
-        path = atomic_write_json(run_dir / "results.json", results)  # last: its presence means "complete"
-        m, nan = result.val_metrics, float("nan")
-        if getattr(system, "supports_planning", True):
-            scores = f"SR {m.get('success_rate', nan):.4f}  mAcc {m.get('mean_accuracy', nan):.4f}  mIoU {m.get('miou', nan):.4f}"
-        else:  # walkthrough-only: validated by ordering shuffled clips
-            scores = f"walkthrough Hamming {m.get('hamming_distance', nan):.4f}  pairwise acc {m.get('pairwise_accuracy', nan):.4f}"
-        print(f"{system.system_name} T={cfg.horizon} ({train.feature_source} features), validation "
-              f"(epoch {result.best_epoch}): {scores}")
-        print(f"checkpoint: {checkpoint}")
-        print(f"results: {path}")
-        return path
+        timing = {"data": data_s, "train": train_s, "total": time.perf_counter() - t_start}
+        return write_results(run_dir, cfg, resolved, system, train_data, result, timing, ctx, device, resume)
     finally:
         if lock is not None:
             lock.release()
