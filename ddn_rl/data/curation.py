@@ -525,7 +525,8 @@ def _new_counts() -> dict[str, Any]:
     }
 
 
-def _plain(counts: dict[str, Any]) -> dict[str, Any]:
+def _sorted_counts(counts: dict[str, Any]) -> dict[str, Any]:
+    """A video-count record with its Counters as sorted dicts (the report's JSON form)."""
     return {k: (dict(sorted(v.items())) if isinstance(v, Counter) else v) for k, v in counts.items()}
 
 
@@ -711,20 +712,27 @@ def curate(
     """Curate every split into ``out_dir/<split>`` (memory-mapped TensorDicts) and return the report.
 
     Each split folder holds one row per stored step (see the module doc) and ``out_dir/<split>.windows.npy``
-    the first row of every ``horizon``-step window. Splits without windows get no folder.
+    the first row of every ``horizon``-step window. Splits without windows get no folder. The steps: plan
+    which videos are kept and how many rows each, refuse a curation with no window or without the disk
+    space it needs, allocate the trajectories, read (or render) and write them one video at a time, and
+    report what was kept, dropped, padded or clipped per split and task.
     """
-    import torch
-    from tensordict import TensorDict
-    from tqdm.auto import tqdm
-
     horizon = validate_horizon(horizon)
     out_dir = Path(out_dir)
     window = config.window()
     vocab = Vocabulary.build(release, config.vocabulary)
-    task_index = {t: i for i, t in enumerate(release.tasks)}
-
-    # ---- plan: which videos are kept, how many rows each --------------------------------------------
     splits, notes, plans, counts, longest = _plan_videos(release, config, horizon, source)
+    _check_windows(plans, splits, counts, longest, horizon, config, source)
+    _check_free_space(out_dir, plans, window, config.keep_frames, horizon)
+    storages = _allocate_trajectories(out_dir, plans, window, config.keep_frames)
+    starts = _write_trajectories(storages, plans, counts, release, config, vocab, source, horizon, progress)
+    for split in storages:
+        np.save(out_dir / f"{split}.windows.npy", np.asarray(starts[split], dtype=np.int64))
+    return _curation_report(release, config, source, horizon, vocab, notes, counts)
+
+
+def _check_windows(plans, splits, counts, longest: int, horizon: int, config: CurationConfig, source: FeatureSource) -> None:
+    """Refuse a curation that would keep no window: every video lacks features, or all are shorter than ``horizon``."""
     total_windows = sum(p.rows - horizon + 1 for ps in plans.values() for p in ps)
     selected = sum(len(v) for v in splits.values())
     no_features = sum(c["videos_dropped"]["no_feature_file"] for per_task in counts.values() for c in per_task.values())
@@ -739,9 +747,13 @@ def curate(
             f"short_video={config.short_video!r}, {selected} videos in the splits"
             + (f", {no_features} of them skipped for missing features)" if no_features else ")")
         )
-    _check_free_space(out_dir, plans, window, config.keep_frames, horizon)
 
-    # ---- allocate the memory-mapped trajectories -------------------------------------------------------
+
+def _allocate_trajectories(out_dir: Path, plans, window: ObservationWindow, keep_frames: bool) -> dict:
+    """One memory-mapped TensorDict per split with rows (``out_dir/<split>``), its space reserved on disk."""
+    import torch
+    from tensordict import TensorDict
+
     out_dir.mkdir(parents=True, exist_ok=True)
     storages = {}
     for split in SPLITS:
@@ -758,7 +770,7 @@ def curate(
             ("next", "terminated"): torch.zeros((), dtype=torch.bool).expand(rows, 1),
             ("next", "truncated"): torch.zeros((), dtype=torch.bool).expand(rows, 1),
         }
-        if config.keep_frames:
+        if keep_frames:
             shape = (rows, window.frames, window.feature_dim)
             fields["observation_frames"] = torch.zeros((), dtype=torch.float32).expand(*shape)
             fields[("next", "observation_frames")] = torch.zeros((), dtype=torch.float32).expand(*shape)
@@ -770,50 +782,72 @@ def curate(
                 raise
             raise OSError(int(code.group(1)), os.strerror(int(code.group(1))), str(out_dir / split)) from None
         _reserve(out_dir / split)  # a full disk fails here (ENOSPC), not later as SIGBUS in a memory-mapped write
+    return storages
 
-    # ---- read/render and write, one video at a time ------------------------------------------------------
+
+def _write_trajectories(storages, plans, counts, release: CrossTaskRelease, config: CurationConfig, vocab: Vocabulary,
+                        source: FeatureSource, horizon: int, progress: bool) -> dict[str, list[int]]:
+    """Read (or render) every kept video's observations and write its rows; returns each split's window starts."""
+    from tqdm.auto import tqdm
+
+    task_index = {t: i for i, t in enumerate(release.tasks)}
     total = sum(len(ps) for ps in plans.values())
     bar = tqdm(total=total, desc=f"curating T={horizon} ({source.name} features)", unit="video", disable=not progress)
-    job = _ObserveJob(source, window, config.time_rounding, config.keep_frames, config.segment_order)
+    job = _ObserveJob(source, config.window(), config.time_rounding, config.keep_frames, config.segment_order)
     ordered = [(split, plan) for split in SPLITS if split in storages for plan in plans[split]]
+    offsets = {split: 0 for split in SPLITS}
+    starts = {split: [] for split in SPLITS}
     with single_threaded_blas():
         results = map(job, (plan.video for _, plan in ordered))
-        offsets = {split: 0 for split in SPLITS}
-        starts = {split: [] for split in SPLITS}
         for (split, plan), (obs, frames, clipped, beyond) in zip(ordered, results):
-            td, c, v = storages[split], counts[split][plan.video.task], plan.video
             offset = offsets[split]
-            rows = np.concatenate([np.zeros(plan.pad, dtype=np.int64), np.arange(len(v.segments))])
-            sl = slice(offset, offset + plan.rows)
-            actions = np.array([vocab.ids[(v.task, seg.step)] for seg in v.segments_in(config.segment_order)], dtype=np.int64)
-            td["observation"][sl] = torch.from_numpy(np.ascontiguousarray(obs[rows, 0]))
-            td["next", "observation"][sl] = torch.from_numpy(np.ascontiguousarray(obs[rows, 1]))
-            if frames is not None:
-                td["observation_frames"][sl] = torch.from_numpy(np.ascontiguousarray(frames[rows, 0]))
-                td["next", "observation_frames"][sl] = torch.from_numpy(np.ascontiguousarray(frames[rows, 1]))
-            td["action"][sl] = torch.from_numpy(actions[rows])
-            td["task"][sl] = task_index[v.task]
-            td["episode"][sl] = plan.episode
-            for key in ("done", "terminated", "truncated"):
-                td["next", key][offset + plan.rows - 1] = True
+            rows = np.concatenate([np.zeros(plan.pad, dtype=np.int64), np.arange(len(plan.video.segments))])
+            _write_rows(storages[split], offset, plan, rows, obs, frames, vocab, task_index[plan.video.task], config.segment_order)
             n_windows = plan.rows - horizon + 1
             starts[split].extend(range(offset, offset + n_windows))
-            # clipped: [n, 2] (before/after observation) x reason
-            c["observations_clipped"]["before_video_start"] += int(clipped[..., 0].sum())
-            c["observations_clipped"]["after_video_end"] += int(clipped[..., 1].sum())
-            c["segments_beyond_features"] += beyond
-            row_clipped = clipped.any(axis=(1, 2))[rows].astype(np.int64)
-            c["windows_clipped"] += int((np.convolve(row_clipped, np.ones(horizon, dtype=np.int64), "valid") > 0).sum())
-            c["steps"] += plan.rows
-            c["windows"] += n_windows
-            c["windows_padded"] += n_windows if plan.pad else 0
+            _count_video(counts[split][plan.video.task], plan, rows, clipped, beyond, horizon)
             offsets[split] += plan.rows
             bar.update(1)
     bar.close()
-    for split in storages:
-        np.save(out_dir / f"{split}.windows.npy", np.asarray(starts[split], dtype=np.int64))
+    return starts
 
-    # ---- the report ------------------------------------------------------------------------------------------
+
+def _write_rows(td, offset: int, plan, rows: np.ndarray, obs, frames, vocab: Vocabulary, task: int, segment_order: str) -> None:
+    """A video's rows ``offset : offset + plan.rows`` of a split's trajectories (``rows``: which step each row repeats)."""
+    import torch
+
+    v = plan.video
+    sl = slice(offset, offset + plan.rows)
+    actions = np.array([vocab.ids[(v.task, seg.step)] for seg in v.segments_in(segment_order)], dtype=np.int64)
+    td["observation"][sl] = torch.from_numpy(np.ascontiguousarray(obs[rows, 0]))
+    td["next", "observation"][sl] = torch.from_numpy(np.ascontiguousarray(obs[rows, 1]))
+    if frames is not None:
+        td["observation_frames"][sl] = torch.from_numpy(np.ascontiguousarray(frames[rows, 0]))
+        td["next", "observation_frames"][sl] = torch.from_numpy(np.ascontiguousarray(frames[rows, 1]))
+    td["action"][sl] = torch.from_numpy(actions[rows])
+    td["task"][sl] = task
+    td["episode"][sl] = plan.episode
+    for key in ("done", "terminated", "truncated"):
+        td["next", key][offset + plan.rows - 1] = True
+
+
+def _count_video(c: dict, plan, rows: np.ndarray, clipped: np.ndarray, beyond: int, horizon: int) -> None:
+    """Add a written video to its task's counts (``clipped``: ``[n, 2]`` before/after observation x reason)."""
+    n_windows = plan.rows - horizon + 1
+    c["observations_clipped"]["before_video_start"] += int(clipped[..., 0].sum())
+    c["observations_clipped"]["after_video_end"] += int(clipped[..., 1].sum())
+    c["segments_beyond_features"] += beyond
+    row_clipped = clipped.any(axis=(1, 2))[rows].astype(np.int64)
+    c["windows_clipped"] += int((np.convolve(row_clipped, np.ones(horizon, dtype=np.int64), "valid") > 0).sum())
+    c["steps"] += plan.rows
+    c["windows"] += n_windows
+    c["windows_padded"] += n_windows if plan.pad else 0
+
+
+def _curation_report(release: CrossTaskRelease, config: CurationConfig, source: FeatureSource, horizon: int,
+                     vocab: Vocabulary, notes, counts) -> dict[str, Any]:
+    """What was curated: the options and protocol, the window, the release, and per split and task the counts."""
+    window = config.window()
     report: dict[str, Any] = {
         "features": source.name,
         "features_description": source.describe(),
@@ -829,12 +863,12 @@ def curate(
         "splits": {},
     }
     for split in SPLITS:
-        per_task = {t: _plain(counts[split][t]) for t in release.tasks if t in counts[split]}
+        per_task = {t: _sorted_counts(counts[split][t]) for t in release.tasks if t in counts[split]}
         totals = _new_counts()
         for t in counts[split].values():
             for k, val in t.items():
                 totals[k] += val
-        report["splits"][split] = {"total": _plain(totals), "per_task": per_task}
+        report["splits"][split] = {"total": _sorted_counts(totals), "per_task": per_task}
     return report
 
 
