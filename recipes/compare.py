@@ -351,20 +351,8 @@ def log_tables(logger, run_dir: Path, *tables, title: str) -> None:
                               title=f"{name.split('_', 1)[1]} ({title})", plot_path=run_dir / f"{name}.png")
 
 
-def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
-    """Everything :func:`main` does, callable from tests and notebooks; returns the results dict."""
-    import torch
-
-    from ddn_rl.data.curation import DATASET_LABELS, CurationConfig
-    from ddn_rl.evaluation.report import evaluation_note, plain, write_results
-    from ddn_rl.training.logging import close_logger, log_scalars, log_text, make_logger
-    from ddn_rl.utils.io import atomic_write_text
-    from ddn_rl.utils.recipe import make_device
-
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if cfg.num_threads:
-        torch.set_num_threads(int(cfg.num_threads))
+def comparison_plan(cfg: DictConfig) -> tuple[list[str], list[str], list[str], list[int], list[int]]:
+    """The planning and walkthrough rows, every system once, the horizons and the seeds (refused when empty)."""
     planning = list(cfg.planning_systems)
     walkthrough = list(cfg.walkthrough_systems)
     systems = list(dict.fromkeys(planning + walkthrough))
@@ -373,6 +361,128 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
         raise ValueError("planning_systems and walkthrough_systems are both empty: nothing to compare")
     if not horizons or not seeds:
         raise ValueError("horizons and seeds must each list at least one value")
+    return planning, walkthrough, systems, horizons, seeds
+
+
+def load_horizon(cfg: DictConfig, horizon: int, systems) -> tuple[dict, dict, dict]:
+    """The splits of one horizon, each system's storage variant of the same windows (``data_overrides``), and
+    what was loaded."""
+    t0 = time.perf_counter()
+    data = make_datasets(cfg, horizon)
+    variants = {}  # per-system storage variants of the same windows (e.g. UAAA's frames)
+    for name in systems:
+        override = as_dict(cfg.data_overrides.get(name, None))
+        if override:
+            variants[name] = make_datasets(cfg, horizon, override)
+            check_same_windows(data, variants[name], f"data_overrides.{name}")
+    info = {**describe_data(data), "load_s": time.perf_counter() - t0,
+            "variants": {n: str(v["train"].cache_path) for n, v in variants.items()}}
+    log.info("T=%d: %s", horizon, info)
+    return data, variants, info
+
+
+def print_run(rec: Mapping, horizon: int, seed: int, name: str) -> None:
+    print(
+        f"[T={horizon} seed={seed}] {name:16s} train {rec['train_s']:6.1f}s eval {rec['eval_s']:5.1f}s  "
+        + "  ".join(f"{k}={rec[t]['metrics'][k]:.4f}" for t, ks in (("planning", PLANNING_METRICS), ("walkthrough", WALKTHROUGH_METRICS))
+                    if t in rec for k in ks),
+        flush=True,
+    )
+
+
+def make_tables(cfg: DictConfig, records: list[dict], per_window: dict, planning, walkthrough) -> tuple[dict, dict]:
+    """Tables 1-3 (aggregated cells) and their markdown."""
+    from ddn_rl.evaluation.report import plain
+
+    confidence = float(cfg.confidence)
+    agg_kwargs = dict(per_window=per_window, n_resamples=int(cfg.n_resamples), seed=int(cfg.eval_seed))
+    table1 = aggregate(records, "planning", PLANNING_METRICS, confidence, **agg_kwargs)
+    table2 = aggregate(records, "walkthrough", WALKTHROUGH_METRICS, confidence, **agg_kwargs)
+    md1 = render_table(table1, planning, PLANNING_METRICS) if table1 else ""
+    md2 = render_table(table2, walkthrough, WALKTHROUGH_METRICS, fmt={"hamming_distance": plain}) if table2 else ""
+    table3 = mean_over_seeds(records, "uncertainty", UNCERTAINTY_METRICS)
+    md3 = render_table(table3, [n for n in planning if any(n in t for t in table3.values())], UNCERTAINTY_METRICS,
+                       fmt={"kl": plain, "nll": plain}) if table3 else ""
+    return {"planning": table1, "walkthrough": table2, "uncertainty": table3}, {"planning": md1, "walkthrough": md2, "uncertainty": md3}
+
+
+def tables_markdown(md: Mapping[str, str], records: list[dict], dataset: str, sources: list[str], seeds, description: Mapping,
+                    confidence: float, elapsed: float) -> str:
+    """``tables.md``: the command, data, features, seeds, intervals and time, then the three tables."""
+    from ddn_rl.evaluation.report import evaluation_note
+
+    k_plans = sorted({r["uncertainty"]["k"] for r in records if "uncertainty" in r})
+    header = (
+        f"Command: `{shlex.join(['python', *sys.argv])}`. "
+        f"Data: {dataset}. Features: {', '.join(sources)} "
+        f"({f'stand-in renderer, NOT the real {dataset} features' if any(s.startswith('standin') for s in sources) else 'real'}). "
+        f"Seeds {seeds}; cells: mean over seeds [{int(round(100 * confidence))}% interval over training seeds and test videos: "
+        f"{description['interval']['description']}; clipped to the metric's range]; "
+        f"SR, mAcc, mIoU, pairwise accuracy in %, Hamming distance in clips. Total time {elapsed / 60:.1f} min.\n\n"
+        + evaluation_note(description)
+    )
+    md1, md2, md3 = md["planning"], md["walkthrough"], md["uncertainty"]
+    return "\n\n".join(
+        part
+        for part in (
+            "# Comparison",
+            header,
+            "## Table 1: procedure planning (test split)" if md1 else "",
+            md1,
+            "## Table 2: walkthrough planning (test split)" if md2 else "",
+            md2,
+            "## Table 3: probabilistic plans (test split)" if md3 else "",
+            (f"The K = {', '.join(map(str, k_plans))} best plans of each window's planner, weighted by the softmax of their "
+             "scores (the diffusion planner's K samples have equal scores: each weighs 1/K); reference = the ground truth of the windows with the same first and last action (the releases' "
+             "grouping); ModePrec, ModeRec in %, KL and NLL in nats over whole plans (docs/metrics.md). "
+             "Cells: mean over seeds, **no intervals**. Systems that return a single plan are not listed.") if md3 else "",
+            md3,
+        )
+        if part
+    ) + "\n"
+
+
+def log_summary(logger, run_dir: Path, tables: Mapping, md: Mapping[str, str], planning, walkthrough, title: str,
+                step: int) -> None:
+    """The tables' markdown as texts, the tables and their bar plots (:func:`log_tables`), and every
+    aggregated cell (with its interval) as a ``final/...`` scalar."""
+    from ddn_rl.training.logging import log_scalars, log_text
+
+    log_text(logger, "table1_planning", md["planning"])
+    log_text(logger, "table2_walkthrough", md["walkthrough"])
+    if md["uncertainty"]:
+        log_text(logger, "table3_uncertainty", md["uncertainty"])
+    log_tables(logger, run_dir, (tables["planning"], planning, PLANNING_METRICS),
+               (tables["walkthrough"], walkthrough, WALKTHROUGH_METRICS),
+               (tables["uncertainty"], planning, UNCERTAINTY_METRICS), title=title)
+    final = {}
+    for table in ("planning", "walkthrough"):
+        for h, by_system in tables[table].items():
+            for name, cells in by_system.items():
+                for m, (mean, low, high) in cells.items():
+                    final[f"final/T{h}/{table}/{name}/{m}"] = mean
+                    if math.isfinite(low):
+                        final[f"final/T{h}/{table}/{name}/{m}_low"] = low
+                        final[f"final/T{h}/{table}/{name}/{m}_high"] = high
+    log_scalars(logger, final, step=step)
+
+
+def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
+    """Everything :func:`main` does, callable from tests and notebooks; returns the results dict."""
+    import torch
+
+    from ddn_rl.data.curation import DATASET_LABELS, NON_CURATION_KEYS, CurationConfig
+    from ddn_rl.evaluation.report import write_results
+    from ddn_rl.training.logging import close_logger, log_scalars, make_logger
+    from ddn_rl.utils.config import build_config
+    from ddn_rl.utils.io import atomic_write_text
+    from ddn_rl.utils.recipe import make_device
+
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.num_threads:
+        torch.set_num_threads(int(cfg.num_threads))
+    planning, walkthrough, systems, horizons, seeds = comparison_plan(cfg)
     make_device(cfg.device)  # fails early on a bad device
     snapshot = model_configs(cfg, systems)  # fails early on a missing config
     logger = make_logger(cfg.logger, run_dir, "compare", config={**as_dict(cfg), "model_configs": snapshot})
@@ -381,18 +491,8 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
     data_info: dict[int, dict] = {}
     t_start = time.perf_counter()
     try:
-        for horizon in horizons:
-            t0 = time.perf_counter()
-            data = make_datasets(cfg, horizon)
-            variants = {}  # per-system storage variants of the same windows (e.g. UAAA's frames)
-            for name in systems:
-                override = as_dict(cfg.data_overrides.get(name, None))
-                if override:
-                    variants[name] = make_datasets(cfg, horizon, override)
-                    check_same_windows(data, variants[name], f"data_overrides.{name}")
-            data_info[horizon] = {**describe_data(data), "load_s": time.perf_counter() - t0,
-                                  "variants": {n: str(v["train"].cache_path) for n, v in variants.items()}}
-            log.info("T=%d: %s", horizon, data_info[horizon])
+        for horizon in horizons:  # every system, every seed, on the same windows
+            data, variants, data_info[horizon] = load_horizon(cfg, horizon, systems)
             for seed in seeds:
                 for name in systems:
                     tables = {t for t, names in (("planning", planning), ("walkthrough", walkthrough)) if name in names}
@@ -401,57 +501,19 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
                     records.append(rec)
                     summary = {f"T{horizon}/{t}/{name}/{k}": v for t in ("planning", "walkthrough") if t in rec for k, v in rec[t]["metrics"].items()}
                     log_scalars(logger, summary, step=len(records))
-                    print(
-                        f"[T={horizon} seed={seed}] {name:16s} train {rec['train_s']:6.1f}s eval {rec['eval_s']:5.1f}s  "
-                        + "  ".join(f"{k}={rec[t]['metrics'][k]:.4f}" for t, ks in (("planning", PLANNING_METRICS), ("walkthrough", WALKTHROUGH_METRICS)) if t in rec for k in ks),
-                        flush=True,
-                    )
+                    print_run(rec, horizon, seed, name)
         confidence = float(cfg.confidence)
-        agg_kwargs = dict(per_window=per_window, n_resamples=int(cfg.n_resamples), seed=int(cfg.eval_seed))
-        table1 = aggregate(records, "planning", PLANNING_METRICS, confidence, **agg_kwargs)
-        table2 = aggregate(records, "walkthrough", WALKTHROUGH_METRICS, confidence, **agg_kwargs)
-        md1 = render_table(table1, planning, PLANNING_METRICS) if table1 else ""
-        md2 = render_table(table2, walkthrough, WALKTHROUGH_METRICS, fmt={"hamming_distance": plain}) if table2 else ""
-        table3 = mean_over_seeds(records, "uncertainty", UNCERTAINTY_METRICS)
-        md3 = render_table(table3, [n for n in planning if any(n in t for t in table3.values())], UNCERTAINTY_METRICS,
-                           fmt={"kl": plain, "nll": plain}) if table3 else ""
-        k_plans = sorted({r["uncertainty"]["k"] for r in records if "uncertainty" in r})
+        tables, md = make_tables(cfg, records, per_window, planning, walkthrough)
         elapsed = time.perf_counter() - t_start
         sources = sorted({d["feature_source"] for d in data_info.values()})
-        dataset = DATASET_LABELS[CurationConfig.from_mapping(cfg.data).dataset]
+        dataset = DATASET_LABELS[build_config(CurationConfig, cfg.data, "data", ignore=NON_CURATION_KEYS).dataset]
         description = describe_comparison(cfg, records, confidence)
-        header = (
-            f"Command: `{shlex.join(['python', *sys.argv])}`. "
-            f"Data: {dataset}. Features: {', '.join(sources)} "
-            f"({f'stand-in renderer, NOT the real {dataset} features' if any(s.startswith('standin') for s in sources) else 'real'}). "
-            f"Seeds {seeds}; cells: mean over seeds [{int(round(100 * confidence))}% interval over training seeds and test videos: "
-            f"{description['interval']['description']}; clipped to the metric's range]; "
-            f"SR, mAcc, mIoU, pairwise accuracy in %, Hamming distance in clips. Total time {elapsed / 60:.1f} min.\n\n"
-            + evaluation_note(description)
-        )
-        text = "\n\n".join(
-            part
-            for part in (
-                "# Comparison",
-                header,
-                "## Table 1: procedure planning (test split)" if md1 else "",
-                md1,
-                "## Table 2: walkthrough planning (test split)" if md2 else "",
-                md2,
-                "## Table 3: probabilistic plans (test split)" if md3 else "",
-                (f"The K = {', '.join(map(str, k_plans))} best plans of each window's planner, weighted by the softmax of their "
-                 "scores (the diffusion planner's K samples have equal scores: each weighs 1/K); reference = the ground truth of the windows with the same first and last action (the releases' "
-                 "grouping); ModePrec, ModeRec in %, KL and NLL in nats over whole plans (docs/metrics.md). "
-                 "Cells: mean over seeds, **no intervals**. Systems that return a single plan are not listed.") if md3 else "",
-                md3,
-            )
-            if part
-        ) + "\n"
+        text = tables_markdown(md, records, dataset, sources, seeds, description, confidence, elapsed)
         atomic_write_text(run_dir / "tables.md", text)
         results = {
             "evaluation": description,
-            "tables": {"planning": table1, "walkthrough": table2, "uncertainty": table3},
-            "markdown": {"planning": md1, "walkthrough": md2, "uncertainty": md3},
+            "tables": tables,
+            "markdown": md,
             "runs": records,
             "data": data_info,
             "command": shlex.join(["python", *sys.argv]),
@@ -465,22 +527,7 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
                         "cpu_count": os.cpu_count(), "torch": torch.__version__},
         }
         write_results(run_dir / "results.json", results)
-        log_text(logger, "table1_planning", md1)
-        log_text(logger, "table2_walkthrough", md2)
-        if md3:
-            log_text(logger, "table3_uncertainty", md3)
-        log_tables(logger, run_dir, (table1, planning, PLANNING_METRICS), (table2, walkthrough, WALKTHROUGH_METRICS),
-                   (table3, planning, UNCERTAINTY_METRICS), title=", ".join(sources) + " features")
-        final = {}
-        for table, agg in (("planning", table1), ("walkthrough", table2)):
-            for h, by_system in agg.items():
-                for name, cells in by_system.items():
-                    for m, (mean, low, high) in cells.items():
-                        final[f"final/T{h}/{table}/{name}/{m}"] = mean
-                        if math.isfinite(low):
-                            final[f"final/T{h}/{table}/{name}/{m}_low"] = low
-                            final[f"final/T{h}/{table}/{name}/{m}_high"] = high
-        log_scalars(logger, final, step=len(records) + 1)
+        log_summary(logger, run_dir, tables, md, planning, walkthrough, ", ".join(sources) + " features", step=len(records) + 1)
     finally:
         close_logger(logger)
     print(text)
