@@ -99,7 +99,7 @@ def test_logger_config_errors(tmp_path):
         make_logger({"backend": "tensorboardx"}, tmp_path, "x")
     with pytest.raises(ValueError, match="logger.mode"):
         make_logger({"backend": "wandb", "mode": "offlne"}, tmp_path, "x")
-    with pytest.raises(ValueError, match=r"logger: unknown key\(s\) \['projet'\]"):
+    with pytest.raises(ValueError, match=r"logger\.projet: unknown key; known keys are \['backend', "):
         make_logger({"backend": "csv", "projet": "p"}, tmp_path, "x")
 
 

@@ -34,16 +34,20 @@ Examples:
 from __future__ import annotations
 
 import csv
+import dataclasses
 import importlib.util
 import io
 import json
 import logging
 import os
 import shutil
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import torch
+
+from ddn_rl.utils.config import build_config, config_dict
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +59,22 @@ _LOGGER_CLASSES = {"WandbLogger": "wandb", "CSVLogger": "csv", "TensorboardLogge
 #: W&B location variables the user set before this module was imported (those are respected)
 _USER_WANDB_ENV = {k: os.environ[k] for k in ("WANDB_CACHE_DIR", "WANDB_DATA_DIR", "WANDB_SILENT", "WANDB_CONSOLE") if k in os.environ}
 WANDB_MODES = ("offline", "online", "disabled")
-LOGGER_KEYS = ("backend", "mode", "project", "group", "exp_name", "log_env_packages", "tags")
+
+
+@dataclass
+class LoggerConfig:
+    """The ``logger`` section (``configs/logger/*.yaml``) as a structured config (keys and types checked)."""
+
+    backend: Any = "wandb"  # wandb | csv | tensorboard | mlflow | none (null / false: none)
+    mode: str = "offline"  # W&B: offline | online | disabled
+    project: str | None = None  # W&B project (default ddn_rl)
+    group: str | None = None  # null: the run, or its -m sweep
+    exp_name: str | None = None  # prefix of the generated experiment name (default ddn_rl)
+    log_env_packages: bool = False
+    tags: list[str] = field(default_factory=list)
+
+
+LOGGER_KEYS = tuple(f.name for f in dataclasses.fields(LoggerConfig))
 
 
 class LoggerSetupError(RuntimeError):
@@ -141,10 +160,7 @@ def make_logger(cfg: Mapping[str, Any] | None, run_dir: str | os.PathLike, exp_n
     """
     from torchrl.record.loggers import generate_exp_name, get_logger
 
-    cfg = _as_dict(cfg)
-    unknown = sorted(set(cfg) - set(LOGGER_KEYS))
-    if unknown:
-        raise ValueError(f"logger: unknown key(s) {unknown}; known keys are {sorted(LOGGER_KEYS)}")
+    cfg = config_dict(build_config(LoggerConfig, cfg, "logger"))
     backend = cfg.get("backend", "wandb")
     backend = "none" if backend in (None, "", False) else str(backend)
     if backend not in BACKENDS:
