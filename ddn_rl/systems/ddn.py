@@ -135,7 +135,9 @@ class DDNSystem(PlanningSystem):
         from ddn_rl.planners import build_planner
         from ddn_rl.planners.factory import PLANNERS, planner_options
 
-        options = dict(build_config(DDNSystemConfig, {"planner": options}, prefix.rsplit(".", 1)[0]).planner)
+        from omegaconf import DictConfig, OmegaConf
+
+        options = OmegaConf.to_container(options, resolve=True) if isinstance(options, DictConfig) else dict(options)
         merged = {**self.config["planner"], **options}
         kind = merged.get("type", "beam")
         if kind in PLANNERS:  # options the new type does not take (e.g. the beam's chunk_size) do not carry over
