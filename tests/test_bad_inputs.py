@@ -3,6 +3,8 @@
 Annotation, task and video-list files that are not UTF-8 or hold an over-long CSV field, an empty ``.npy``,
 optimiser values of the wrong type, ``examples=-1``, an unknown ``optim.selection``, checkpoints that are
 text or damaged or away from their run, every video without features, a resume with another batch size.
+Values of the wrong type in ``optim.*`` and ``data.*`` are hydra's to refuse while it composes the config
+(against their structured configs): its message names the override and the key (exit status 1).
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -152,12 +155,26 @@ def trained(tmp_path_factory):
     return base / "run", base / "cache"
 
 
+@pytest.mark.parametrize(
+    "override, key",
+    [("optim.betas=[0.5,x]", "optim.betas[1]"), ("optim.scheduler.factor=x", "optim.scheduler.factor"),
+     ("data.max_videos=abc", "data.max_videos")],
+)
+def test_hydra_refuses_values_of_the_wrong_type_while_composing(override, key):
+    """configs/optim and configs/data extend their structured configs (optim/base, data/base): hydra's own
+    error names the override, its cause the key."""
+    from hydra.errors import ConfigCompositionException
+
+    with pytest.raises(ConfigCompositionException, match=re.escape(f"Error merging override {override}")) as err:
+        compose("train", override)
+    assert f"full_key: {key}" in str(err.value.__cause__)
+
+
 @pytest.mark.slow  # needs the recipe-trained run (a subprocess)
 @pytest.mark.parametrize(
     "overrides, match",
     [
-        (["optim.betas=[0.5,x]"], r"optim\.betas"),
-        (["optim.scheduler.factor=x"], r"optim\.scheduler\.factor"),
+        (["+optim.momentum=0.9"], r"optim\.momentum: unknown key"),  # hydra adds it (+); the library refuses it
         (["optim.lr=inf"], r"optim\.lr: must be a positive finite number, got inf"),
         (["optim.selection=bogus"], r"optim\.selection: \['bogus'\] not validation metric"),
         (["batch_size=0"], r"batch_size"),
