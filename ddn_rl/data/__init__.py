@@ -26,7 +26,7 @@ Examples:
 
 from __future__ import annotations
 
-import importlib
+from ddn_rl.utils.lazy import lazy_exports
 
 _LAZY = {
     "load_crosstask": "annotations",
@@ -63,11 +63,4 @@ _LAZY = {
 __all__ = sorted(_LAZY)
 
 
-def __getattr__(name: str):
-    if name in _LAZY:
-        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return __all__
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY)

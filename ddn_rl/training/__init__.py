@@ -9,7 +9,7 @@ Importing this package imports no torch: the names below load their module on fi
 
 from __future__ import annotations
 
-import importlib
+from ddn_rl.utils.lazy import lazy_exports
 
 _LAZY = {
     "OPTIM_DEFAULTS": "loop",
@@ -22,11 +22,4 @@ _LAZY = {
 __all__ = sorted(_LAZY)
 
 
-def __getattr__(name: str):
-    if name in _LAZY:
-        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return __all__
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY)
