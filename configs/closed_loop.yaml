@@ -33,6 +33,8 @@ num_threads: 1           # torch intra-op threads (null: torch's default); 1 as 
 progress: false
 
 hydra:
+  searchpath:           # the model presets and structured configs the package ships (ddn_rl/conf)
+    - pkg://ddn_rl.conf
   run:
     dir: outputs/closed_loop/${now:%Y-%m-%d_%H-%M-%S-%f}
   job:

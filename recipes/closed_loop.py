@@ -74,7 +74,7 @@ def checkpoint_for(checkpoints: dict, name: str, horizon: int) -> str | None:
 
 
 def model_config(cfg: DictConfig, name: str, seed: int) -> dict:
-    """``configs/model/<name>.yaml`` with ``model_overrides.<name>``; seeded samplers get the run's seed."""
+    """``ddn_rl/conf/model/<name>.yaml`` with ``model_overrides.<name>``; seeded samplers get the run's seed."""
     from compare import SEEDED_SAMPLERS  # recipes/compare.py, next to this script
 
     from ddn_rl.pipeline import model_config as read_model_config
@@ -145,7 +145,8 @@ def render_tables(agg: dict, systems: list[str]) -> str:
 
 
 def run(cfg: DictConfig) -> Path:
-    from ddn_rl.data.curation import CurationConfig, describe_protocol
+    from ddn_rl.data.curation import NON_CURATION_KEYS, CurationConfig, describe_protocol
+    from ddn_rl.utils.config import build_config
     from ddn_rl.evaluation.report import describe_evaluation, evaluation_note, write_results
     from ddn_rl.pipeline import make_splits, train_or_load
     from ddn_rl.utils.io import atomic_write_text
@@ -183,7 +184,7 @@ def run(cfg: DictConfig) -> Path:
         r["closed_loop"].pop("per_window")
         r["closed_loop"].pop("video")
     first = records[0]["closed_loop"]
-    description = describe_evaluation(describe_protocol(CurationConfig.from_mapping(cfg.data)), first["interval"])
+    description = describe_evaluation(describe_protocol(build_config(CurationConfig, cfg.data, "data", ignore=NON_CURATION_KEYS)), first["interval"])
     source = f"{feature_source} ({'stand-in renderer, NOT the real CrossTask features' if feature_source.startswith('standin') else 'real'})"
     header = (f"# Closed-loop planning on held-out videos\n\nFeatures: {source}. Seeds {seeds}. Closed loop: at each step the system "
               "plans the steps left from the real observation after the true earlier steps; its first action is scored, then the "

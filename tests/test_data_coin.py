@@ -10,7 +10,9 @@ import pytest
 
 from ddn_rl.data.annotations import AnnotationError
 from ddn_rl.data.coin import load_coin, parse_coin_database
-from ddn_rl.data.curation import ConfigError, CurationConfig, Vocabulary, count_windows, describe_protocol, describe_windows
+from ddn_rl.data.curation import (NON_CURATION_KEYS, ConfigError, CurationConfig, Vocabulary, count_windows, describe_protocol,
+                                  describe_windows)
+from ddn_rl.utils.config import build_config
 from ddn_rl.data.releases import load_release
 from ddn_rl.data.toy import write_toy_coin
 
@@ -21,7 +23,7 @@ def _compose(name: str, *overrides: str) -> CurationConfig:
     from hydra import compose, initialize_config_dir
 
     with initialize_config_dir(config_dir=str(REPO / "configs"), version_base="1.3"):
-        return CurationConfig.from_mapping(compose(config_name="curate", overrides=[f"data={name}", *overrides]).data)
+        return build_config(CurationConfig, compose(config_name="curate", overrides=[f"data={name}", *overrides]).data, "data", ignore=NON_CURATION_KEYS)
 
 
 @pytest.fixture

@@ -24,10 +24,11 @@ def _compose(config_name: str, overrides):
 
 @pytest.mark.parametrize("data", ["coin", "coin_pdpp", "coin_schema", "niv", "niv_pdpp", "niv_schema"])
 def test_compare_composes_every_dataset_with_the_quick_preset(data, tmp_path):
-    from ddn_rl.data.curation import CurationConfig
+    from ddn_rl.data.curation import NON_CURATION_KEYS, CurationConfig
+    from ddn_rl.utils.config import build_config
 
     cfg = _compose("compare", [f"data={data}", "compare=quick", f"data.annotations_root={tmp_path}"])
-    config = CurationConfig.from_mapping(cfg.data)
+    config = build_config(CurationConfig, cfg.data, "data", ignore=NON_CURATION_KEYS)
     assert config.dataset == data.split("_")[0] and config.video_fraction == 0.2 and cfg.optim.epochs == 3
     assert config.features == "standin"
 

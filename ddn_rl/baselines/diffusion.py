@@ -38,6 +38,7 @@ Examples:
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass, field
 
 import torch
 from tensordict import TensorDict
@@ -49,9 +50,33 @@ from ddn_rl.objectives.plan_diffusion import PlanDiffusionLoss
 from ddn_rl.planners.diffusion import SELECTIONS, DiffusionPlanner
 from ddn_rl.systems.base import PlanningSystem, register_system
 
-__all__ = ["DiffusionSystem"]
+__all__ = ["DiffusionConfig", "DiffusionSystem"]
 
 log = logging.getLogger(__name__)
+
+
+@dataclass
+class DiffusionConfig:
+    """The ``model`` section of ``model=diffusion`` (a structured config: keys and types checked, ``model.<key>``)."""
+
+    num_tasks: int = 18  # task classes (CrossTask's 18 primary tasks); 0: no task condition
+    hidden_dim: int = 128  # U-Net width of the first level (PDPP: 256)
+    dim_mults: list[int] = field(default_factory=lambda: [1, 2, 4])  # level widths as multiples of hidden_dim (PDPP: 1, 2, 4)
+    kernel_size: int = 3
+    diffusion_steps: int = 200  # PDPP: 200
+    schedule: str = "cosine"  # cosine (PDPP) | linear
+    sampling_steps: int = 10  # DDIM jumps at inference (PDPP: 10)
+    ddim_eta: float = 0.0  # DDIM noise: 0 deterministic given the starting noise
+    num_samples: int = 10  # plans sampled per query (plans [B, K, T])
+    selection: str = "mode"  # mode: the most frequent sampled plan | first: one sample
+    endpoint_weight: float = 10.0  # weight of the first and last step in the denoising loss (PDPP: 10)
+    task_hidden: int = 256
+    task_layers: int = 2
+    task_weight: float = 1.0
+    activation: str = "relu"  # of the task classifier
+    standardize: bool = True  # observations as z-scores of the training statistics
+    suffix_prob: float = 0.0  # probability of training a batch on a random suffix of its windows (closed loop)
+    seed: int = 0  # sampling stream
 
 
 @register_system("diffusion")
@@ -59,30 +84,10 @@ class DiffusionSystem(PlanningSystem):
     """PDPP-style diffusion planner: temporal U-Net over the plan, task classifier, DDIM sampling."""
 
     trainable = True
-    DEFAULTS = {
-        "num_tasks": 18,  # task classes (CrossTask's 18 primary tasks); 0: no task condition
-        "hidden_dim": 128,  # U-Net width of the first level (PDPP: 256)
-        "dim_mults": [1, 2, 4],  # level widths as multiples of hidden_dim (PDPP: 1, 2, 4)
-        "kernel_size": 3,
-        "diffusion_steps": 200,  # PDPP: 200
-        "schedule": "cosine",  # cosine (PDPP) | linear
-        "sampling_steps": 10,  # DDIM jumps at inference (PDPP: 10)
-        "ddim_eta": 0.0,  # DDIM noise: 0 deterministic given the starting noise
-        "num_samples": 10,  # plans sampled per query (plans [B, K, T])
-        "selection": "mode",  # mode: the most frequent sampled plan | first: one sample
-        "endpoint_weight": 10.0,  # weight of the first and last step in the denoising loss (PDPP: 10)
-        "task_hidden": 256,
-        "task_layers": 2,
-        "task_weight": 1.0,
-        "activation": "relu",  # of the task classifier
-        "standardize": True,  # observations as z-scores of the training statistics
-        "suffix_prob": 0.0,  # probability of training a batch on a random suffix of its windows (closed loop)
-        "seed": 0,  # sampling stream
-    }
 
     def __init__(self, obs_dim: int, num_actions: int, horizon: int, config=None):
         super().__init__(obs_dim, num_actions, horizon, config)
-        cfg = self.cfg = resolve_config(self.system_name, self.config, self.DEFAULTS)
+        cfg = self.cfg = resolve_config(self.system_name, self.config, DiffusionConfig)
         self.config = dict(self.cfg)  # resolved: what a checkpoint stores to rebuild it
         require_positive(cfg, "hidden_dim", "kernel_size", "diffusion_steps", "sampling_steps", "num_samples", "task_hidden", "task_layers")
         require_choice(cfg, "schedule", set(SCHEDULES))

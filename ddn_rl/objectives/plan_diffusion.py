@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Mapping
 
 import torch
 import torch.nn.functional as F
@@ -113,14 +112,6 @@ class PlanDiffusionLoss(LossModule):
         self.task_weight = float(task_weight)
         self.suffix_prob = float(suffix_prob)
         self.diagnostics = diagnostics
-
-    @classmethod
-    def from_mapping(cls, model: PlanDiffusionModel, mapping: Mapping[str, Any] | None) -> "PlanDiffusionLoss":
-        mapping = dict(mapping or {})
-        unknown = sorted(set(mapping) - set(cls.OPTIONS))
-        if unknown:
-            raise ValueError(f"PlanDiffusionLoss: unknown option(s) {unknown}; known options are {sorted(cls.OPTIONS)}")
-        return cls(model, **mapping)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
