@@ -21,6 +21,8 @@ Examples:
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
 from ddn_rl.baselines.common import check_clips, planning_horizon, require_positive, resolve_config
@@ -29,19 +31,26 @@ from ddn_rl.systems.base import PlanningSystem, register_system
 __all__ = ["RandomSystem"]
 
 
+@dataclass
+class RandomConfig:
+    """The ``model`` section of ``model=random`` (a structured config: keys and types checked, ``model.<key>``)."""
+
+    seed: int = 0
+    num_plans: int = 20  # K uniform plans per window (the first is the plan), 1/K each
+
+
 @register_system("random")
 class RandomSystem(PlanningSystem):
     """Uniform plans over the ``A`` actions and uniform orders of the middle clips (seeded)."""
 
     trainable = False
     supports_walkthrough = True
-    DEFAULTS = {"seed": 0, "num_plans": 20}
     #: offset of the second generator's seed (the K - 1 extra plans)
     EXTRA_SEED = 1_000_003
 
     def __init__(self, obs_dim: int, num_actions: int, horizon: int, config=None):
         super().__init__(obs_dim, num_actions, horizon, config)
-        self.cfg = resolve_config(self.system_name, self.config, self.DEFAULTS)
+        self.cfg = resolve_config(self.system_name, self.config, RandomConfig)
         self.config = dict(self.cfg)  # resolved: what a checkpoint stores to rebuild it
         require_positive(self.cfg, "num_plans")
         if int(self.cfg["num_plans"]) != self.cfg["num_plans"]:
