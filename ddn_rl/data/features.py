@@ -40,6 +40,17 @@ FEATURE_DIM = 3200
 BLOCKS = {"i3d": (0, 1024), "resnet": (1024, 3072), "audio": (3072, 3200)}
 
 
+
+def npy_folder_stats(folder) -> tuple[int, int, int]:
+    """``(count, total size, newest mtime in ns)`` of the ``.npy`` files directly in ``folder`` (a cache fingerprint)."""
+    count = size = newest = 0
+    with os.scandir(folder) as it:
+        for entry in it:
+            if entry.name.endswith(".npy") and entry.is_file():
+                st = entry.stat()
+                count, size, newest = count + 1, size + st.st_size, max(newest, st.st_mtime_ns)
+    return count, size, newest
+
 class FeatureError(ValueError):
     """A feature file is missing, of the wrong shape or dtype, or holds NaN/inf; names the file."""
 
@@ -141,12 +152,7 @@ class NpyFeatureSource(FeatureSource):
 
     def fingerprint(self) -> str:
         """The folder, and the count, total size and newest modification time of its ``.npy`` files."""
-        count = size = newest = 0
-        with os.scandir(self.folder) as it:
-            for entry in it:
-                if entry.name.endswith(".npy") and entry.is_file():
-                    st = entry.stat()
-                    count, size, newest = count + 1, size + st.st_size, max(newest, st.st_mtime_ns)
+        count, size, newest = npy_folder_stats(self.folder)
         digest = hashlib.sha256(f"{self.folder}|{count}|{size}|{newest}".encode()).hexdigest()[:16]
         return f"real:{digest}"
 

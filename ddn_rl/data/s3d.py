@@ -182,12 +182,9 @@ class S3DFeatureSource(FeatureSource):
 
     def fingerprint(self) -> str:
         """The folder, the width, and the count, total size and newest modification time of its ``.npy`` files."""
-        count = size = newest = 0
-        with os.scandir(self.folder) as it:
-            for entry in it:
-                if entry.name.endswith(".npy") and entry.is_file():
-                    st = entry.stat()
-                    count, size, newest = count + 1, size + st.st_size, max(newest, st.st_mtime_ns)
+        from ddn_rl.data.features import npy_folder_stats
+
+        count, size, newest = npy_folder_stats(self.folder)
         digest = hashlib.sha256(f"{self.folder}|{self.dim}|{count}|{size}|{newest}".encode()).hexdigest()[:16]
         return f"s3d:{digest}"
 
