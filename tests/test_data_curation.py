@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,7 @@ from ddn_rl.data.curation import (
     assign_splits,
     curate,
     format_report,
+    select_videos,
 )
 from ddn_rl.data.features import FeatureError, MissingFeaturesError, NpyFeatureSource
 from ddn_rl.data.standin import StandinFeatureSource
@@ -65,6 +67,7 @@ def test_default_yaml_lists_every_option_with_the_dataclass_defaults():
         ("val_fraction", 1.0, r"data.val_fraction: expected a number in \[0, 1\)"),
         ("video_fraction", 0.0, r"data.video_fraction: expected a number in \(0, 1\]"),
         ("max_videos", 0, "data.max_videos: expected null or an integer >= 1"),
+        ("min_videos_per_task", -1, "data.min_videos_per_task: expected an integer >= 0"),
         ("keep_frames", "maybe", "data.keep_frames: Value 'maybe' is not a valid bool"),
         ("frames", 5, "data.frames: only used with observation 'custom'"),
         ("colour", "red", "data.colour: unknown key; known keys are"),
@@ -153,6 +156,21 @@ def test_video_subsets_are_nested():
     q = {v.vid for vs in quarter.values() for v in vs}
     h = {v.vid for vs in half.values() for v in vs}
     assert q < h and len(h) == pytest.approx(2 * len(q), rel=0.05)
+
+
+def test_a_floor_of_videos_per_task_keeps_small_tasks_and_leaves_large_ones():
+    from collections import Counter
+
+    release = load_crosstask()
+    sizes = Counter(v.task for v in release.videos)
+    kept = lambda config: Counter(v.task for v in select_videos(release, config))  # noqa: E731
+    plain, floored = kept(CurationConfig(video_fraction=0.2)), kept(CurationConfig(video_fraction=0.2, min_videos_per_task=40))
+    for task, n in sizes.items():
+        assert plain[task] == math.ceil(0.2 * n) and floored[task] == max(math.ceil(0.2 * n), min(40, n))
+    assert plain != floored and kept(CurationConfig(video_fraction=0.2, min_videos_per_task=15)) == plain  # every task has >= 86
+    assert "min_videos_per_task" in CurationConfig(video_fraction=0.2, min_videos_per_task=15).cache_options()
+    for config in (CurationConfig(), CurationConfig(min_videos_per_task=15), CurationConfig(video_fraction=0.2)):
+        assert "min_videos_per_task" not in config.cache_options()  # no effect: the cache keys written before it hold
 
 
 # ---- curation ---------------------------------------------------------------------------------------------

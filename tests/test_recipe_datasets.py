@@ -33,6 +33,24 @@ def test_compare_composes_every_dataset_with_the_quick_preset(data, tmp_path):
     assert config.features == "standin"
 
 
+@pytest.mark.parametrize("preset", ["compare", "closed_loop", "variable_horizon"])
+def test_the_quick_subset_of_a_niv_sized_dataset_has_validation_windows(preset, tmp_path):
+    """NIV has ~30 videos a task: a fifth of them left no validation windows; the quick presets' floor keeps 15."""
+    from ddn_rl.data.curation import NON_CURATION_KEYS, CurationConfig, count_windows
+    from ddn_rl.data.releases import load_release
+    from ddn_rl.utils.config import build_config
+
+    root = write_toy_niv(tmp_path / "niv", videos_per_task=30, seed=0)
+    cfg = _compose(preset, ["data=niv", f"{preset}=quick", f"data.annotations_root={root}"])
+    config = build_config(CurationConfig, cfg.data, "data", ignore=NON_CURATION_KEYS)
+    release = load_release(config)
+    for horizon in (3, 4):
+        counts = count_windows(release, config, horizon)
+        assert min(counts["train"], counts["val"], counts["test"]) > 0, (horizon, counts)
+    fifth = build_config(CurationConfig, {**cfg.data, "min_videos_per_task": 0}, "data", ignore=NON_CURATION_KEYS)
+    assert count_windows(release, fifth, 3)["val"] == 0  # what the floor mends
+
+
 @pytest.mark.slow  # recipe subprocess runs
 def test_curate_recipe_on_coin_and_a_truncated_coin_json(tmp_path):
     root = write_toy_coin(tmp_path / "coin", num_tasks=3, videos_per_task=8, seed=4)

@@ -32,6 +32,7 @@ standin_seed: 0           # seed of the stand-in renderer
 missing_features: error   # a video without a feature file: error | skip (counted in the report)
 keep_frames: false        # also store the un-reduced frames as observation_frames [frames, 3200]
 video_fraction: 1.0       # keep this share of each task's videos (fixed nested subset; benchmarks)
+min_videos_per_task: 0    # with video_fraction < 1: at least this many of each task's videos (small datasets)
 max_videos: null          # keep at most this many videos (same fixed order; smoke runs)
 cache_root: null          # where curated datasets are cached; null = $DDN_RL_CACHE or ~/.cache/ddn_rl
 # Other datasets and feature layouts (docs/data.md: COIN, NIV, S3D features); data=coin and data=niv set them.

@@ -206,6 +206,8 @@ class CurationConfig:
         missing_features: a video without a feature file is an ``'error'`` or is ``'skip'``-ped (reported).
         keep_frames: also store the un-reduced frames as ``observation_frames`` ``[frames, 3200]``.
         video_fraction: keep this share of each task's videos (a fixed, nested subset; benchmarks).
+        min_videos_per_task: with ``video_fraction < 1``, keep at least this many of each task's videos (all of
+            a task with fewer), so a subset of a small dataset (NIV: ~30 videos a task) still has validation windows.
         max_videos: keep at most this many videos (the same fixed order; tests, smoke runs).
     """
 
@@ -230,6 +232,7 @@ class CurationConfig:
     missing_features: str = "error"
     keep_frames: bool = False
     video_fraction: float = 1.0
+    min_videos_per_task: int = 0
     max_videos: int | None = None
 
     def __post_init__(self):
@@ -272,6 +275,8 @@ class CurationConfig:
             fail("val_fraction", f"expected a number in [0, 1), got {self.val_fraction!r}")
         if not _is_number(self.video_fraction) or not 0.0 < self.video_fraction <= 1.0:
             fail("video_fraction", f"expected a number in (0, 1], got {self.video_fraction!r}")
+        if not _is_int(self.min_videos_per_task) or self.min_videos_per_task < 0:
+            fail("min_videos_per_task", f"expected an integer >= 0, got {self.min_videos_per_task!r}")
         if self.max_videos is not None and (not _is_int(self.max_videos) or self.max_videos < 1):
             fail("max_videos", f"expected null or an integer >= 1, got {self.max_videos!r}")
         if not isinstance(self.keep_frames, bool):
@@ -340,6 +345,8 @@ class CurationConfig:
         opts.pop("annotations_root")  # the release enters the key through its content fingerprint
         opts.pop("features_root")  # the real source enters through its fingerprint
         opts.pop("split_root")  # the split files enter through the release's fingerprint
+        if self.min_videos_per_task == 0 or self.video_fraction >= 1.0:
+            opts.pop("min_videos_per_task")  # no effect then (and the default keeps the cache keys written before it)
         for key, default in (("dataset", "crosstask"), ("feature_dim", None)):
             if opts[key] == default:
                 opts.pop(key)  # options added later: their defaults keep the cache keys written before them
@@ -456,7 +463,8 @@ def select_videos(release: CrossTaskRelease, config: CurationConfig) -> list[Vid
         keep = set()
         for vs in by_task.values():
             ranked = sorted(vs, key=lambda v: _unit_hash("subset", v.vid))
-            keep.update(id(v) for v in ranked[: math.ceil(config.video_fraction * len(vs))])
+            count = max(math.ceil(config.video_fraction * len(vs)), min(config.min_videos_per_task, len(vs)))
+            keep.update(id(v) for v in ranked[:count])
         videos = [v for v in videos if id(v) in keep]
     if config.max_videos is not None and len(videos) > config.max_videos:
         ranked = sorted(videos, key=lambda v: _unit_hash("subset", v.vid))[: config.max_videos]
@@ -999,7 +1007,8 @@ def describe_protocol(config: CurationConfig) -> dict[str, str]:
                 }.get(config.features, config.features)
     subset = ""
     if config.video_fraction < 1.0 or config.max_videos is not None:
-        subset = f"; subset: video_fraction={config.video_fraction}, max_videos={config.max_videos}"
+        floor = f" (at least {config.min_videos_per_task} a task)" if config.min_videos_per_task and config.video_fraction < 1.0 else ""
+        subset = f"; subset: video_fraction={config.video_fraction}{floor}, max_videos={config.max_videos}"
     vocabulary = {105: "merged actions", 133: "task-specific steps", 778: "COIN's step ids", 48: "NIV's task steps"}
     return {
         "split": split + subset,
