@@ -17,6 +17,8 @@ systems: [random, retrieval, ddn_no_t, ddn, diffusion]   # every system that can
 model_overrides:
   diffusion: {suffix_prob: 0.5}
 checkpoints: null        # {system: {T: path}}: load these instead of training (one seed only)
+reuse_runs: []           # earlier compare / closed_loop run dirs (keep_checkpoints=true): a (T, seed, system) whose best.pt
+                         # is there, trained with the same model config, is loaded, not retrained
 # the comparison's optimisation (configs/compare.yaml), for every trainable system
 optim:
   lr: 1.0e-3

@@ -47,6 +47,25 @@ def make_splits(data_cfg: Mapping[str, Any], horizon: int, batch_size: int, cach
     }
 
 
+def reusable_checkpoint(run_dirs, horizon: int, seed: int, name: str) -> Path | None:
+    """The best checkpoint of ``(horizon, seed, name)`` in the first of ``run_dirs`` (earlier comparison or
+    closed-loop run directories, ``runs/T<h>/seed<s>/<name>/checkpoints/best.pt``) that has one, else ``None``.
+
+    Examples:
+        >>> import tempfile
+        >>> root = Path(tempfile.mkdtemp())
+        >>> best = root / "runs" / "T3" / "seed0" / "ddn" / "checkpoints" / "best.pt"
+        >>> best.parent.mkdir(parents=True); _ = best.write_bytes(b"")
+        >>> reusable_checkpoint([root], 3, 0, "ddn") == best, reusable_checkpoint([root], 4, 0, "ddn")
+        (True, None)
+    """
+    for root in run_dirs or []:
+        path = Path(root) / "runs" / f"T{horizon}" / f"seed{seed}" / name / "checkpoints" / "best.pt"
+        if path.is_file():
+            return path
+    return None
+
+
 def train_or_load(
     name: str,
     model_cfg: Mapping[str, Any],
@@ -60,9 +79,11 @@ def train_or_load(
     checkpoint: str | Path | None = None,
     logger=None,
     progress: bool = False,
+    expect_config: bool = False,
 ):
     """``(system, record)``: ``name`` trained on ``splits["train"]`` (selected on ``splits["val"]``) or loaded
     from ``checkpoint`` (its non-gradient state, e.g. a retrieval index, refitted); seeded systems restarted.
+    ``expect_config``: a loaded checkpoint must have been trained with ``model_cfg`` (else a ``ValueError``).
 
     ``record`` holds the system, horizon, seed, ``train_s`` and what training selected (best epoch,
     validation metrics, checkpoint) or the checkpoint loaded.
@@ -81,6 +102,10 @@ def train_or_load(
         system = load_system(checkpoint, map_location=device)
         if system.system_name != name or system.horizon != horizon:
             raise ValueError(f"checkpoint {checkpoint} holds {system.system_name} for T={system.horizon}, not {name} for T={horizon}")
+        if expect_config:
+            wanted = build_system(name, train.obs_dim, train.num_actions, horizon, dict(model_cfg)).config
+            if system.config != wanted:
+                raise ValueError(f"checkpoint {checkpoint} was trained with another model config for {name!r}")
         system.fit(train)  # non-gradient state (e.g. a retrieval index) is rebuilt, not stored
         record["checkpoint"] = str(checkpoint)
     else:

@@ -19,6 +19,7 @@ gets ``tables.md`` and ``results.json`` (last, atomically).
     python recipes/closed_loop.py                                   # DDN, w/o T, diffusion, retrieval, random; T = 3
     python recipes/closed_loop.py closed_loop=quick                 # a data subset and few epochs
     python recipes/closed_loop.py 'checkpoints={ddn: {3: outputs/train/ddn-T3/<run>/checkpoints/best.pt}}' seeds=[0]
+    python recipes/closed_loop.py 'reuse_runs=[outputs/compare/<run>]'    # the comparison's kept checkpoints, every seed
 """
 
 from __future__ import annotations
@@ -67,10 +68,17 @@ def check_options(cfg: DictConfig) -> tuple[list[int], list[int], list[str], dic
     return horizons, seeds, systems, checkpoints
 
 
-def checkpoint_for(checkpoints: dict, name: str, horizon: int) -> str | None:
+def checkpoint_for(cfg: DictConfig, checkpoints: dict, name: str, horizon: int, seed: int) -> tuple[str | None, bool]:
+    """The checkpoint to load for ``(name, horizon, seed)``, if any, and whether it must match the model config:
+    ``checkpoints`` first, then ``reuse_runs`` (earlier comparison or closed-loop runs with kept checkpoints)."""
+    from ddn_rl.pipeline import reusable_checkpoint
+
     by_horizon = checkpoints.get(name) or {}
     path = by_horizon.get(horizon) or by_horizon.get(str(horizon))
-    return hydra.utils.to_absolute_path(str(path)) if path else None
+    if path:
+        return hydra.utils.to_absolute_path(str(path)), False
+    reused = reusable_checkpoint([hydra.utils.to_absolute_path(str(r)) for r in cfg.get("reuse_runs", None) or []], horizon, seed, name)
+    return (str(reused), True) if reused is not None else (None, False)
 
 
 def model_config(cfg: DictConfig, name: str, seed: int) -> dict:
@@ -169,9 +177,10 @@ def run(cfg: DictConfig) -> Path:
         feature_source = splits["test"].feature_source
         for seed in seeds:
             for name in systems:
+                checkpoint, expect_config = checkpoint_for(cfg, checkpoints, name, horizon, seed)
                 system, record = train_or_load(
                     name, model_config(cfg, name, seed), optim, splits, horizon, run_dir / "runs" / f"T{horizon}" / f"seed{seed}" / name,
-                    seed=seed, device=device, checkpoint=checkpoint_for(checkpoints, name, horizon), progress=bool(cfg.progress))
+                    seed=seed, device=device, checkpoint=checkpoint, progress=bool(cfg.progress), expect_config=expect_config)
                 if not getattr(system, "supports_planning", True):
                     raise ValueError(f"systems: {name!r} does not plan action sequences (walkthrough only)")
                 record["closed_loop"] = evaluate_system(cfg, system, splits["test"], device)

@@ -203,11 +203,9 @@ def run_one(
 
 def reusable_checkpoint(cfg: DictConfig, horizon: int, seed: int, name: str) -> Path | None:
     """The best checkpoint of ``(horizon, seed, name)`` in one of ``cfg.reuse_runs`` (earlier run dirs), if any."""
-    for root in cfg.get("reuse_runs", None) or []:
-        path = Path(hydra.utils.to_absolute_path(str(root))) / "runs" / f"T{horizon}" / f"seed{seed}" / name / "checkpoints" / "best.pt"
-        if path.is_file():
-            return path
-    return None
+    from ddn_rl.pipeline import reusable_checkpoint as find
+
+    return find([hydra.utils.to_absolute_path(str(root)) for root in cfg.get("reuse_runs", None) or []], horizon, seed, name)
 
 
 def split_per_window(record: dict, store: dict) -> None:

@@ -35,6 +35,17 @@ def test_smoke_closed_loop_writes_the_table_and_every_number(tmp_path):
         assert len(r["accuracy_by_step"]) == 3 and "per_window" not in r
     assert results["model_configs"]["diffusion"]["suffix_prob"] == 0.5
 
+    # reuse_runs: the run's kept checkpoints are loaded (not retrained) and plan the same test split the same way
+    again = tmp_path / "again"
+    proc = subprocess.run([*cmd[:-1], f"hydra.run.dir={again}", f"reuse_runs=[{run_dir}]", "systems=[ddn,diffusion]"],
+                          capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    reran = {r["system"]: r for r in json.loads((again / "results.json").read_text())["runs"]}
+    for name in ("ddn", "diffusion"):
+        assert reran[name]["checkpoint"] == str(run_dir / "runs" / "T3" / "seed0" / name / "checkpoints" / "best.pt")
+        assert reran[name]["closed_loop"]["metrics"] == runs[name]["metrics"], name
+    assert not (again / "runs" / "T3" / "seed0" / "ddn" / "checkpoints").exists()
+
 
 def compose(*overrides: str):
     from hydra import compose as hydra_compose
