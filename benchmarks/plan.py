@@ -17,6 +17,11 @@ Measures (medians over repeats, ``torch.set_num_threads`` left at its default):
   it costs 0.57 GFLOP per sampled plan at T = 3, so larger settings take minutes), with ``K = 1`` and ``K = 10``
   sampled plans per query, and the ratio of the beam planner's plans/s to it, as the median over rounds of the ratio within
   a round (both timed back to back);
+- plans/s of TorchRL's own ``CEMPlanner`` (``torchrl.modules``) on the same DDN in the latent env's relaxed
+  action (``LatentPlanningEnv(ddn, T, action_mode="logits", relaxation="soft")``, 256 candidates, top 16,
+  8 iterations, receding horizon through ``env.rollout``: the settings of ``benchmarks/torchrl_planners.py``,
+  which also scores its plans) at batch 1 and T = 3 (``--cem-batches``, ``--cem-horizons``), and the ratio
+  of the beam planner's plans/s to it (median over rounds, both timed back to back);
 - the whole CrossTask test split of the default protocol (pdpp split, 105 actions, T = 3), planned in
   one call (target: < 5 s); the windows come from ``ddn_rl.data``'s dataset (stand-in features) or,
   with ``--no-dataset`` or when it cannot be built, their count from the annotations and random features;
@@ -148,6 +153,25 @@ def diffusion_model() -> PlanDiffusionModel:
     return build_system("diffusion", 3200, 105, 3, {}).model
 
 
+def cem_rollout(ddn: DualDynamicsNetwork, horizon: int, queries: TensorDict, candidates: int = 256, top_k: int = 16,
+                optim_steps: int = 8):
+    """``env.rollout(T, CEMPlanner(env, …))`` from the queries' starts and goals: a function to time (TorchRL's
+    planner searches before each step over the steps left; the plan is the argmax of the committed actions)."""
+    from torchrl.modules import CEMPlanner
+
+    from ddn_rl.envs import LatentPlanningEnv
+
+    env = LatentPlanningEnv(ddn, horizon, action_mode="logits", relaxation="soft")
+    planner = CEMPlanner(env, planning_horizon=horizon, optim_steps=optim_steps, num_candidates=candidates, top_k=top_k)
+
+    def plan() -> torch.Tensor:
+        with torch.no_grad():
+            start = env.reset(env.encode_queries(queries))
+            return env.action_ids(env.rollout(horizon, planner, tensordict=start, auto_reset=False)["action"])
+
+    return plan
+
+
 def random_queries(batch: int, obs_dim: int, seed: int = 0) -> TensorDict:
     g = torch.Generator().manual_seed(seed)
     return TensorDict(
@@ -214,6 +238,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--diffusion-samples", type=int, nargs="+", default=[1, 10], help="plans the diffusion planner samples per query")
     parser.add_argument("--diffusion-batches", type=int, nargs="+", default=[1, 64], help="batches (of --batches) the diffusion planner is timed at")
     parser.add_argument("--diffusion-horizons", type=int, nargs="+", default=[3], help="horizons (of --horizons) the diffusion planner is timed at")
+    parser.add_argument("--cem-batches", type=int, nargs="+", default=[1], help="batches (of --batches) TorchRL's CEMPlanner is timed at")
+    parser.add_argument("--cem-horizons", type=int, nargs="+", default=[3], help="horizons (of --horizons) TorchRL's CEMPlanner is timed at")
     parser.add_argument("--repeats", type=int, default=9)
     parser.add_argument("--no-dataset", action="store_true", help="count the test windows instead of loading them")
     parser.add_argument("--device", default="cpu")
@@ -223,6 +249,7 @@ def main(argv=None) -> dict:
     if args.quick:
         args.horizons, args.batches, args.queue_queries, args.repeats = [3], [1, 64], 2, 2
         args.diffusion_batches, args.diffusion_samples = [1], [1, 2]
+        args.cem_batches = [1]
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -246,6 +273,9 @@ def main(argv=None) -> dict:
         "diffusion": {"config": "configs/model/diffusion.yaml defaults (hidden_dim 128, dim_mults [1, 2, 4], 200 steps), 18 tasks",
                       "sampling_steps": 10, "samples_per_query": args.diffusion_samples, "weights": "random",
                       "parameters": sum(p.numel() for p in diffusion.parameters())},
+        "cem": {"planner": "torchrl.modules.CEMPlanner on LatentPlanningEnv(ddn, T, action_mode='logits', relaxation='soft'), "
+                           "env.rollout(T, planner): a search before each step over the steps left",
+                "num_candidates": 256, "top_k": 16, "optim_steps": 8},
         "planner": {"beam_width": beam_width, "expand_k": expand_k, "beam_chunk_size": CPU_CHUNK_SIZE if device.type == "cpu" else CUDA_CHUNK_SIZE, "beam_workers": "torch.get_num_threads()", "queue": "beta = 20T, eta = 20, eps = 1e-5"},
         "flop_count": "matmul FLOPs of f, P and T per plan from the layer shapes, 2 per multiply-add, elementwise ops not counted; achieved_gflops counts the work as implemented (factorised first layers), model_equivalent_gflops the same plans done with plain module calls",
         "statistic": f"median of {args.repeats} repeats (batch 1: {4 * args.repeats}) after one warm-up; beam and queue repeats interleaved",
@@ -256,7 +286,7 @@ def main(argv=None) -> dict:
     result["matmul_gflops"] = {"fp32_2048x2048x2048": mm_big, "fp32_6400x128x128 (T candidate layer shape)": mm_t}
     print(f"matmul: {mm_big:.1f} GFLOP/s (2048^3), {mm_t:.1f} GFLOP/s (6400x128x128)", flush=True)
 
-    beam_rows, queue_rows, diffusion_rows = [], [], []
+    beam_rows, queue_rows, diffusion_rows, cem_rows = [], [], [], []
     for horizon in args.horizons:
         # one job per batch size and one for the queue form; their repeats are interleaved in time so
         # that load from other processes falls on all of them alike
@@ -270,6 +300,8 @@ def main(argv=None) -> dict:
             for k in args.diffusion_samples:
                 sampler = DiffusionPlanner(diffusion, horizon, num_samples=k, sampling_steps=10)
                 jobs.append(("diffusion", (batch, k), partial(sampler, td.clone()), 4 if batch == 1 else 1))
+        for batch in [b for b in args.batches if b in args.cem_batches and horizon in args.cem_horizons]:
+            jobs.append(("cem", batch, cem_rollout(ddn, horizon, random_queries(batch, 3200).to(device)), 1))
         queue = QueuePlanner.from_model(ddn, horizon, threads=None)  # thread count set here, not by the planner
         queue_td = random_queries(args.queue_queries, 3200, seed=2).to(device)
         jobs.append(("queue", args.queue_queries, partial(queue.plan, queue_td), 1))
@@ -294,6 +326,14 @@ def main(argv=None) -> dict:
                 print(f"diffusion T={horizon} B={batch:5d} K={k:3d}: {row['plans_per_s']:9.1f} plans/s  "
                       f"(beam/diffusion {row['beam_over_diffusion']:.1f}x)", flush=True)
                 continue
+            if kind == "cem":
+                beam_i = next(j for j, job in enumerate(jobs) if job[0] == "beam" and job[1] == n)
+                row = {"horizon": horizon, "batch": n, "median_s": med, "plans_per_s": n / med, "plans_per_cpu_s": n / med_cpu,
+                       "times_s": wall[i], "cpu_s": cpu[i],
+                       "beam_over_cem": statistics.median(c / b for b, c in zip(wall[beam_i], wall[i]))}
+                cem_rows.append(row)
+                print(f"CEM   T={horizon} B={n:5d}: {row['plans_per_s']:9.2f} plans/s  (beam/CEM {row['beam_over_cem']:.1f}x)", flush=True)
+                continue
             row = {
                 "horizon": horizon,
                 "median_s": med,
@@ -317,7 +357,7 @@ def main(argv=None) -> dict:
                 row.update(queries=n, seconds_per_plan=med / n, torch_threads=1 if kind == "queue_one_thread" else torch.get_num_threads())
                 queue_rows.append(row)
                 print(f"queue T={horizon} ({row['torch_threads']} thread(s)): {row['plans_per_s']:9.2f} plans/s  ({row['plans_per_cpu_s']:.2f} plans per CPU s)", flush=True)
-    result["beam"], result["queue"], result["diffusion"] = beam_rows, queue_rows, diffusion_rows
+    result["beam"], result["queue"], result["diffusion"], result["cem"]["rows"] = beam_rows, queue_rows, diffusion_rows, cem_rows
     result["beam_over_diffusion_note"] = (
         "median over rounds of (diffusion seconds / beam seconds) for the same batch and horizon, both timed back to back in a "
         "round: how many times more plans per second the beam planner makes; the beam returns its 20 best plans, the "

@@ -33,6 +33,8 @@ def test_plan_benchmark_smoke(tmp_path):
     assert result["beam"][0]["flops_per_plan"]["total"] > 0
     assert {(row["batch"], row["samples_per_query"]) for row in result["diffusion"]} == {(1, 1), (1, 2)}
     assert all(row["plans_per_s"] > 0 and row["beam_over_diffusion"] > 0 for row in result["diffusion"])
+    (cem,) = result["cem"]["rows"]  # TorchRL's CEMPlanner beside the beam, in the same run
+    assert cem["batch"] == 1 and cem["plans_per_s"] > 0 and cem["beam_over_cem"] > 0 and len(cem["times_s"]) == 2
 
 
 def test_plan_bound_benchmark_smoke(tmp_path):
