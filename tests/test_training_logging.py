@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import socket
+from pathlib import Path
 
 import pytest
 import torch
@@ -114,39 +115,81 @@ def test_a_missing_optional_backend_says_what_to_install(tmp_path, backend):
 @pytest.mark.skipif(not backend_available("tensorboard"), reason="tensorboard is not installed (pip install 'ddn_rl[tensorboard]')")
 def test_tensorboard_logger_writes_event_files(tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from tensorboard.plugins.hparams.plugin_data_pb2 import HParamsPluginData
+
+    from ddn_rl.training.dashboard import log_curation_report
 
     logger = make_logger({"backend": "tensorboard"}, tmp_path, "test", config={"optim": {"lr": 0.1, "betas": [0.9, 0.99]}})
     try:
         system, train, val = small_run()
+        log_curation_report(logger, {"splits": {"train": {"total": {"videos": 3, "windows": 32}}}})
         train_system(system, train, val, {"epochs": 2}, tmp_path, logger=logger, progress=False)
     finally:
         close_logger(logger)
-    events = list((tmp_path / "tensorboard").rglob("events.out.tfevents.*"))
-    assert events, "no TensorBoard event file"
-    acc = EventAccumulator(str(events[0].parent), size_guidance={"images": 0, "tensors": 0, "scalars": 0}).Reload()
+    (run,) = (tmp_path / "tensorboard").iterdir()  # <experiment>/events.* and <experiment>/<time>/events.* (hparams)
+    assert list(run.glob("events.out.tfevents.*")), "no TensorBoard event file"
+    (hparams_run,) = [p.parent for p in run.glob("*/events.out.tfevents.*")]
+    hparams = EventAccumulator(str(hparams_run)).Reload().PluginTagToContent("hparams")["_hparams_/session_start_info"]
+    assert dict(HParamsPluginData.FromString(hparams).session_start_info.hparams)["optim.lr"].number_value == 0.1
+    acc = EventAccumulator(str(run), size_guidance={"images": 0, "tensors": 0, "scalars": 0}).Reload()
     tags = acc.Tags()
-    assert {"val/success_rate", "train/loss", "val/accuracy_by_step/1"} <= set(tags["scalars"])
+    assert {"val/success_rate", "train/loss", "val/accuracy_by_step/1", "lr"} <= set(tags["scalars"]), tags["scalars"]
     assert [e.step for e in acc.Scalars("val/success_rate")] == [1, 2]
-    assert "val/accuracy_by_step" in tags["images"] and len(acc.Images("val/accuracy_by_step")) == 2
-    assert any(t.startswith("val/example_plans") for t in tags["tensors"])  # text summaries (Markdown tables)
+    # the per-step accuracy plot of each validation: PNG images of a real size
+    images = acc.Images("val/accuracy_by_step")
+    assert [e.step for e in images] == [1, 2] and all(e.width > 100 and e.height > 100 for e in images)
+    assert all(e.encoded_image_string.startswith(b"\x89PNG") for e in images)
+
+    def text(tag):  # the text summaries' contents (tables are Markdown), by step
+        return {e.step: e.tensor_proto.string_val[0].decode() for e in acc.Tensors(tag)}
+
+    texts = {t.removesuffix("/text_summary") for t in tags["tensors"]}
+    assert {"val/example_plans", "val/most_missed_actions", "curation_report"} <= texts, texts
+    plans = text(next(t for t in tags["tensors"] if t.startswith("val/example_plans")))
+    assert sorted(plans) == [1, 2]
+    header, rule, *rows = plans[1].splitlines()
+    assert header.startswith("| window | task | video | start | goal | truth | plan |") and len(rows) == 8
+    assert all(" → " in row for row in rows) and {row.split(" | ")[7] for row in rows} <= {"✓", "✗"}
+    missed = text(next(t for t in tags["tensors"] if t.startswith("val/most_missed_actions")))
+    assert next(iter(missed.values())).startswith("| action | occurrences | missed |")
 
 
 @pytest.mark.skipif(not backend_available("mlflow"), reason="mlflow is not installed (pip install 'ddn_rl[mlflow]')")
 def test_mlflow_logger_records_metrics_tables_and_images(tmp_path):
     import mlflow
+    from PIL import Image
+
+    from ddn_rl.training.dashboard import log_curation_report
 
     logger = make_logger({"backend": "mlflow", "group": "g"}, tmp_path, "test", config={"optim": {"lr": 0.1}})
     try:
         system, train, val = small_run()
-        train_system(system, train, val, {"epochs": 1}, tmp_path, logger=logger, progress=False)
+        log_curation_report(logger, {"splits": {"train": {"total": {"videos": 3, "windows": 32}}}})
+        train_system(system, train, val, {"epochs": 2}, tmp_path, logger=logger, progress=False)
     finally:
         close_logger(logger)
+    assert mlflow.active_run() is None  # close_logger ended the run
     client = mlflow.tracking.MlflowClient(tracking_uri=(tmp_path / "mlruns").as_uri())
     (run,) = client.search_runs([client.get_experiment_by_name("ddn_rl").experiment_id])
+    assert run.info.status == "FINISHED" and run.info.run_name.startswith("ddn_rl_test")
     assert run.data.tags["group"] == "g" and run.data.params["optim.lr"] == "0.1"
-    assert "val/success_rate" in run.data.metrics
-    artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
-    assert {"tables", "images"} <= artifacts
+    assert [m.step for m in client.get_metric_history(run.info.run_id, "val/success_rate")] == [1, 2]
+    # sections kept, deeper levels with "." (the file store cannot hold both val/mean_accuracy and val/mean_accuracy/...)
+    assert {"train/loss", "val/accuracy_by_step.1", "val/mean_accuracy", "val/mean_accuracy.macro_precision", "lr"} <= set(run.data.metrics)
+
+    def files(path=None):  # every artifact file, recursively
+        for a in client.list_artifacts(run.info.run_id, path):
+            yield from files(a.path) if a.is_dir else [a.path]
+
+    stored = set(files())
+    assert {"tables/val_example_plans/1.csv", "tables/val_example_plans/2.csv", "tables/val_most_missed_actions/final.csv",
+            "tables/curation_report/final.csv"} <= stored, stored
+    assert {"images/val_accuracy_by_step/1/accuracy_by_step.png", "images/val_accuracy_by_step/2/accuracy_by_step.png"} <= stored
+    local = client.download_artifacts(run.info.run_id, "", str(tmp_path / "download"))
+    header, *rows = (Path(local) / "tables" / "val_example_plans" / "1.csv").read_text().splitlines()
+    assert header.startswith("window,task,video,start,goal,truth,plan") and len(rows) == 8 and " → " in rows[0]
+    with Image.open(Path(local) / "images" / "val_accuracy_by_step" / "1" / "accuracy_by_step.png") as image:
+        assert image.format == "PNG" and min(image.size) > 100
 
 
 def test_an_evaluation_finds_the_group_its_training_run_logged_under(tmp_path):

@@ -41,6 +41,7 @@ import json
 import logging
 import os
 import shutil
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -179,18 +180,39 @@ def make_logger(cfg: Mapping[str, Any] | None, run_dir: str | os.PathLike, exp_n
     elif backend == "tensorboard":
         logger = get_logger("tensorboard", logger_name=str(run_dir / "tensorboard"), experiment_name=name)
     elif backend == "mlflow":
-        tags = {"group": group} if group else {}
-        tags.update({f"tag.{t}": "true" for t in cfg.get("tags") or []})
-        logger = get_logger("mlflow", logger_name=str(run_dir / "mlruns"), experiment_name=str(cfg.get("project") or "ddn_rl"),
-                            mlflow_kwargs={"tags": tags or None})
-        import mlflow
-
-        mlflow.set_tag("mlflow.runName", name)
+        logger = _make_mlflow_logger(cfg, run_dir, name, group)
     else:
         return _make_wandb_logger(cfg, run_dir, name, group, config)
     if config is not None:
         hparams = _as_dict(config)
         logger.log_hparams(flatten_config(hparams) if backend in ("tensorboard", "mlflow") else hparams)
+    return logger
+
+
+def _make_mlflow_logger(cfg: dict, run_dir: Path, name: str, group: str | None):
+    """TorchRL's ``MLFlowLogger`` on a file store at ``<run_dir>/mlruns`` (what ``get_logger`` builds), its
+    artifacts (tables, images) under ``<run_dir>/mlartifacts``.
+
+    MLflow >= 3.10 keeps the file store in maintenance mode and refuses it unless
+    ``MLFLOW_ALLOW_FILE_STORE=true``; that is set here unless the user set it. The file store needs no
+    database (a SQLite store needs SQLAlchemy and alembic and takes ~10 s to create its tables per run)
+    and ``mlflow ui --backend-store-uri <run_dir>/mlruns`` opens it (docs/logging.md)."""
+    from torchrl.record.loggers import get_logger
+
+    os.environ.setdefault("MLFLOW_ALLOW_FILE_STORE", "true")
+    tags = {"group": group} if group else {}
+    tags.update({f"tag.{t}": "true" for t in cfg.get("tags") or []})
+    store = run_dir / "mlruns"
+    try:
+        # artifacts beside the store, not in it (TorchRL's default, the store's root, reads there as a broken experiment)
+        logger = get_logger("mlflow", logger_name=str(store), experiment_name=str(cfg.get("project") or "ddn_rl"),
+                            mlflow_kwargs={"artifact_location": (run_dir / "mlartifacts").resolve().as_uri()})
+        import mlflow
+
+        # run tags (TorchRL's ``tags`` are the experiment's, set only when it is created)
+        mlflow.set_tags({"mlflow.runName": name, **tags})
+    except Exception as err:  # MlflowException (e.g. a refused file store), OSError
+        raise LoggerSetupError(f"logger: could not start MLflow on the file store {store}: {err}") from err
     return logger
 
 
@@ -272,12 +294,29 @@ def recorded_run_group(run_dir: str | os.PathLike) -> str | None:
     return str(explicit) if explicit else run_group(run_dir, multirun=str(mode).endswith("MULTIRUN"))
 
 
+def mlflow_metric_name(name: str) -> str:
+    """``name`` as an MLflow metric: its first ``/`` (the section: ``train/``, ``val/``, ``test/``) kept,
+    later ones as ``.``. MLflow's file store keeps a metric in the file ``metrics/<name>``, so
+    ``val/mean_accuracy`` (a file) and ``val/mean_accuracy/macro_precision`` (a file in a directory of the
+    same path) cannot both exist there.
+
+    Examples:
+        >>> mlflow_metric_name("val/mean_accuracy/macro_precision"), mlflow_metric_name("train/loss"), mlflow_metric_name("lr")
+        ('val/mean_accuracy.macro_precision', 'train/loss', 'lr')
+    """
+    section, sep, rest = name.partition("/")
+    return section + sep + rest.replace("/", ".")
+
+
 def log_scalars(logger, metrics: Mapping[str, Any], step: int | None = None) -> None:
     """Log every number of ``metrics`` (vectors expanded, see :func:`flatten_metrics`)."""
     if logger is None:
         return
     flat = flatten_metrics(metrics)
-    if backend_of(logger) in ("wandb", "mlflow"):
+    backend = backend_of(logger)
+    if backend == "mlflow":
+        flat = {mlflow_metric_name(k): v for k, v in flat.items()}
+    if backend in ("wandb", "mlflow"):
         logger.log_metrics(flat, step=step)  # one W&B history row, one MLflow call
         return
     for name, value in flat.items():
@@ -425,10 +464,15 @@ def use_artifact(logger, path: str | os.PathLike, name: str, kind: str = "model"
 
 
 def close_logger(logger) -> None:
-    """Flush and close a logger (W&B: finish the run)."""
+    """Flush and close a logger (W&B: finish the run; MLflow: end the run, ``FAILED`` when called while an
+    exception propagates, e.g. from a ``finally`` block, else ``FINISHED``)."""
     if logger is None:
         return
     try:
         logger.close()
+        if backend_of(logger) == "mlflow":  # TorchRL's close leaves the MLflow run active (RUNNING)
+            import mlflow
+
+            mlflow.end_run(status="FAILED" if sys.exc_info()[0] is not None else "FINISHED")
     except Exception:  # noqa: BLE001 - closing must not hide the run's real outcome
         log.exception("closing the logger failed")
