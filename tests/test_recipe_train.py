@@ -115,3 +115,33 @@ def test_unknown_top_level_key_is_rejected_by_hydra(tmp_path, cache_root):
     proc = run_recipe(tmp_path / "run", cache_root, "epoch=3")
     assert proc.returncode == 1 and "epoch" in proc.stderr  # hydra's refusal: status 1 (the recipe's own: 2, README)
     assert not (tmp_path / "run" / "results.json").exists()
+
+
+@pytest.mark.slow  # recipe subprocess runs
+@pytest.mark.parametrize("backend", ["tensorboard", "mlflow"])
+def test_the_optional_logger_backends_record_a_smoke_run(tmp_path, cache_root, backend, monkeypatch):
+    from ddn_rl.training.logging import backend_available
+
+    if not backend_available(backend):
+        pytest.skip(f"{backend} is not installed (pip install -e '.[test]')")
+    run_dir = tmp_path / "run"
+    proc = run_recipe(run_dir, cache_root, f"logger={backend}")
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    if backend == "tensorboard":
+        from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+        (events,) = run_dir.glob("tensorboard/*/events.out.tfevents.*")
+        acc = EventAccumulator(str(events.parent), size_guidance={"images": 0, "scalars": 0}).Reload()
+        assert [e.step for e in acc.Scalars("val/success_rate")] == [1] and len(acc.Images("val/accuracy_by_step")) == 1
+        return
+    import mlflow
+
+    monkeypatch.setenv("MLFLOW_ALLOW_FILE_STORE", "true")  # what the recipe sets to write the store (docs/training.md, "Logging")
+    client = mlflow.tracking.MlflowClient(tracking_uri=(run_dir / "mlruns").as_uri())
+    (run,) = client.search_runs([client.get_experiment_by_name("ddn_rl").experiment_id])
+    assert run.info.status == "FINISHED" and run.data.tags["group"] == f"{tmp_path.name}-run"  # the run is its own group
+    assert run.data.params["model.name"] == "ddn" and "val/success_rate" in run.data.metrics
+    artifacts = Path(run.info.artifact_uri.removeprefix("file://"))
+    assert artifacts.is_relative_to(run_dir / "mlartifacts")
+    assert (artifacts / "tables" / "val_example_plans" / "1.csv").read_text().startswith("window,task,video,start,goal,truth,plan")
+    assert (artifacts / "images" / "val_accuracy_by_step" / "1" / "accuracy_by_step.png").stat().st_size > 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import socket
 from pathlib import Path
 
@@ -155,11 +156,13 @@ def test_tensorboard_logger_writes_event_files(tmp_path):
 
 
 @pytest.mark.skipif(not backend_available("mlflow"), reason="mlflow is not installed (pip install 'ddn_rl[mlflow]')")
-def test_mlflow_logger_records_metrics_tables_and_images(tmp_path):
+def test_mlflow_logger_records_metrics_tables_and_images(tmp_path, monkeypatch):
     import mlflow
     from PIL import Image
 
     from ddn_rl.training.dashboard import log_curation_report
+
+    monkeypatch.delenv("MLFLOW_ALLOW_FILE_STORE", raising=False)  # make_logger sets it (MLflow >= 3.10 needs it)
 
     logger = make_logger({"backend": "mlflow", "group": "g"}, tmp_path, "test", config={"optim": {"lr": 0.1}})
     try:
@@ -169,6 +172,7 @@ def test_mlflow_logger_records_metrics_tables_and_images(tmp_path):
     finally:
         close_logger(logger)
     assert mlflow.active_run() is None  # close_logger ended the run
+    assert os.environ["MLFLOW_ALLOW_FILE_STORE"] == "true"
     client = mlflow.tracking.MlflowClient(tracking_uri=(tmp_path / "mlruns").as_uri())
     (run,) = client.search_runs([client.get_experiment_by_name("ddn_rl").experiment_id])
     assert run.info.status == "FINISHED" and run.info.run_name.startswith("ddn_rl_test")
@@ -190,6 +194,21 @@ def test_mlflow_logger_records_metrics_tables_and_images(tmp_path):
     assert header.startswith("window,task,video,start,goal,truth,plan") and len(rows) == 8 and " → " in rows[0]
     with Image.open(Path(local) / "images" / "val_accuracy_by_step" / "1" / "accuracy_by_step.png") as image:
         assert image.format == "PNG" and min(image.size) > 100
+
+
+@pytest.mark.skipif(not backend_available("mlflow"), reason="mlflow is not installed (pip install 'ddn_rl[mlflow]')")
+def test_an_mlflow_run_closed_by_an_error_is_marked_failed(tmp_path):
+    import mlflow
+
+    logger = make_logger({"backend": "mlflow"}, tmp_path, "test")
+    with pytest.raises(RuntimeError, match="diverged"):
+        try:
+            raise RuntimeError("diverged")
+        finally:  # how the recipes close their logger
+            close_logger(logger)
+    client = mlflow.tracking.MlflowClient(tracking_uri=(tmp_path / "mlruns").as_uri())
+    (run,) = client.search_runs([client.get_experiment_by_name("ddn_rl").experiment_id])
+    assert run.info.status == "FAILED" and mlflow.active_run() is None
 
 
 def test_an_evaluation_finds_the_group_its_training_run_logged_under(tmp_path):

@@ -8,8 +8,8 @@
 - ``backend: csv``: TorchRL's ``CSVLogger`` under ``<run_dir>/csv``;
 - ``backend: tensorboard``: TorchRL's ``TensorboardLogger`` under ``<run_dir>/tensorboard`` (optional:
   ``pip install 'ddn_rl[tensorboard]'``);
-- ``backend: mlflow``: TorchRL's ``MLFlowLogger`` with a file store under ``<run_dir>/mlruns`` (optional:
-  ``pip install 'ddn_rl[mlflow]'``);
+- ``backend: mlflow``: TorchRL's ``MLFlowLogger`` with a file store under ``<run_dir>/mlruns``, artifacts
+  under ``<run_dir>/mlartifacts`` (optional: ``pip install 'ddn_rl[mlflow]'``);
 - ``backend: none``: no logger (every helper here accepts ``None``).
 
 The helpers :func:`log_scalars`, :func:`log_text`, :func:`log_table`, :func:`log_image`,
@@ -196,7 +196,7 @@ def _make_mlflow_logger(cfg: dict, run_dir: Path, name: str, group: str | None):
     MLflow >= 3.10 keeps the file store in maintenance mode and refuses it unless
     ``MLFLOW_ALLOW_FILE_STORE=true``; that is set here unless the user set it. The file store needs no
     database (a SQLite store needs SQLAlchemy and alembic and takes ~10 s to create its tables per run)
-    and ``mlflow ui --backend-store-uri <run_dir>/mlruns`` opens it (docs/logging.md)."""
+    and ``mlflow ui --backend-store-uri <run_dir>/mlruns`` opens it (docs/training.md, "Logging")."""
     from torchrl.record.loggers import get_logger
 
     os.environ.setdefault("MLFLOW_ALLOW_FILE_STORE", "true")
