@@ -16,6 +16,7 @@ systems: [random, retrieval, ddn_no_t, ddn, diffusion]   # every system that can
 # suffixes of the windows here, so it has seen the shorter plans it is asked for after each step.
 model_overrides:
   diffusion: {suffix_prob: 0.5}
+recurrent_state: carry   # P's state (DDN, w/o T) along the true steps (carry, as P was trained) | reset before every replan
 checkpoints: null        # {system: {T: path}}: load these instead of training (one seed only)
 reuse_runs: []           # earlier compare / closed_loop run dirs (keep_checkpoints=true): a (T, seed, system) whose best.pt
                          # is there, trained with the same model config, is loaded, not retrained

@@ -57,6 +57,10 @@ def check_options(cfg: DictConfig) -> tuple[list[int], list[int], list[str], dic
             raise ValueError(f"{key}: expected a non-empty list of integers, got {values}")
     if not systems:
         raise ValueError("systems: empty; list at least one planning system")
+    from ddn_rl.planners.replanning import RECURRENT_STATE
+
+    if cfg.recurrent_state not in RECURRENT_STATE:
+        raise ValueError(f"recurrent_state: expected one of {RECURRENT_STATE}, got {cfg.recurrent_state!r}")
     checkpoints = OmegaConf.to_container(cfg.checkpoints, resolve=True) if cfg.checkpoints is not None else {}
     if not isinstance(checkpoints, dict) or any(not isinstance(v, dict) for v in checkpoints.values()):
         raise ValueError(f"checkpoints: expected {{system: {{T: path}}}}, got {checkpoints!r}")
@@ -103,7 +107,8 @@ def evaluate_system(cfg: DictConfig, system, test, device) -> dict:
     open_loop = collect_plans(system, test, batch_size=int(cfg.eval_batch_size), device=device)
     if hasattr(system, "reset"):
         system.reset()  # seeded systems: the closed loop starts the stream again
-    closed = collect_closed_loop(system, test, batch_size=int(cfg.eval_batch_size), device=device)
+    closed = collect_closed_loop(system, test, batch_size=int(cfg.eval_batch_size), device=device,
+                                 recurrent_state=str(cfg.recurrent_state))
     result = evaluate_closed_loop(closed, open_loop, confidence=float(cfg.confidence), n_resamples=int(cfg.n_resamples),
                                   seed=int(cfg.eval_seed), keep_per_window=True)
     result["eval_s"] = time.perf_counter() - t0
@@ -197,7 +202,7 @@ def run(cfg: DictConfig) -> Path:
     source = f"{feature_source} ({'stand-in renderer, NOT the real CrossTask features' if feature_source.startswith('standin') else 'real'})"
     header = (f"# Closed-loop planning on held-out videos\n\nFeatures: {source}. Seeds {seeds}. Closed loop: at each step the system "
               "plans the steps left from the real observation after the true earlier steps; its first action is scored, then the "
-              "true step happens. Open loop: one plan from start and goal. Cells: %, mean over seeds "
+              f"true step happens; P's recurrent state: {cfg.recurrent_state}. Open loop: one plan from start and goal. Cells: %, mean over seeds "
               f"[{int(round(100 * float(cfg.confidence)))} % interval over training seeds and test videos, clipped to the "
               "metric's range]; the gain is paired "
               f"over the same windows. Total time {(time.perf_counter() - t_start) / 60:.1f} min.\n\n" + evaluation_note(description))

@@ -136,6 +136,36 @@ def test_ddn_first_closed_loop_step_is_its_open_loop_first_action():
     assert np.array_equal(closed.actions[:, 0], open_loop.pred[:, 0])  # the same query, the same planner
 
 
+@pytest.mark.parametrize("name", ["ddn", "ddn_no_t"])
+def test_carried_recurrent_state_is_ps_state_along_the_true_steps(name):
+    """With ``recurrent_state="carry"`` the replan at step k starts from P's state after reading o_0..o_{k-1}
+    and the true a_0..a_{k-2} (teacher forcing, as in training); with ``"reset"`` from zeros."""
+    torch.manual_seed(0)
+    data = _data(4)
+    system = build_system(name, 6, 5, 3, SMALL_DDN).eval()
+    seen = []
+    plan = system.plan
+    system.plan = lambda td: (seen.append(td.get("recurrent_state", None)), plan(td))[1]
+    collect_closed_loop(system, data, batch_size=4)
+    w, ddn = _windows(data), system.ddn
+    prior = ddn.action_prior_module()
+    clips = torch.cat([w["observation"][:, :1], w["next", "observation"]], 1)  # o_0 .. o_T
+    with torch.no_grad():
+        td = TensorDict({"goal_state": ddn.encode(w["goal_observation"][:, 0]), "prev_action": torch.full((4,), ddn.start_token),
+                         "recurrent_state": torch.zeros_like(seen[1])}, [4])
+        for k in range(3):
+            assert torch.allclose(seen[k], td["recurrent_state"], atol=1e-6), k
+            td.set("state", ddn.encode(clips[:, k]))
+            td = prior(td)
+            td.set("recurrent_state", td["next", "recurrent_state"]).set("prev_action", w["action"][:, k])
+    assert float(seen[2].abs().sum()) > 0
+    seen.clear()
+    collect_closed_loop(system, data, batch_size=4, recurrent_state="reset")
+    assert seen == [None, None, None]
+    with pytest.raises(ValueError, match="recurrent_state: expected one of"):
+        ReplanningPolicy(system, recurrent_state="keep")
+
+
 def test_scores_and_paired_gain():
     gt = np.array([[0, 1, 2], [0, 1, 2], [3, 3, 3], [1, 1, 1]])
     closed = ClosedLoopOutcome(gt=gt, actions=np.array([[0, 1, 2], [0, 0, 2], [3, 3, 3], [1, 1, 0]]), video=np.array([0, 0, 1, 2]))

@@ -69,11 +69,11 @@ def recipe():
 
 def test_presets_compose_and_bad_options_name_the_key(recipe):
     full = compose()
-    assert full.systems == SYSTEMS and full.horizons == [3] and full.model_overrides.diffusion.suffix_prob == 0.5
+    assert full.systems == SYSTEMS and full.horizons == [3] and full.recurrent_state == "carry" and full.model_overrides.diffusion.suffix_prob == 0.5
     quick = compose("closed_loop=quick")
     assert quick.optim.epochs < full.optim.epochs and quick.data.video_fraction < 1.0
     for overrides, key in ((["seeds=[0,1]", "checkpoints={ddn: {3: a.pt}}"], "checkpoints"), (["checkpoints={upn: {3: a.pt}}"], "checkpoints"),
-                           (["systems=[]"], "systems"), (["horizons=[0]"], "horizons"), (["checkpoints={ddn: a.pt}"], "checkpoints")):
+                           (["systems=[]"], "systems"), (["horizons=[0]"], "horizons"), (["recurrent_state=keep"], "recurrent_state"), (["checkpoints={ddn: a.pt}"], "checkpoints")):
         with pytest.raises(ValueError, match=key):
             recipe.check_options(compose(*overrides))
     assert recipe.check_options(compose("seeds=[0]", "checkpoints={ddn: {3: a.pt}}"))[3] == {"ddn": {3: "a.pt"}}

@@ -58,18 +58,35 @@ class ClosedLoopOutcome:
     window: np.ndarray | None = None  # [N] window ids, None if absent
 
 
-def collect_closed_loop(system, dataset, batch_size: int = 1024, device=None) -> ClosedLoopOutcome:
+def recurrent_state_primer_for(system):
+    """The ``TensorDictPrimer`` of P's recurrent state for a system with a DDN that has P, else ``None``."""
+    ddn = getattr(system, "ddn", None)
+    if ddn is None or getattr(ddn, "conjugate_dynamics", None) is None:
+        return None
+    from ddn_rl.envs.latent import recurrent_state_primer
+
+    return recurrent_state_primer(ddn.action_prior_module())
+
+
+def collect_closed_loop(system, dataset, batch_size: int = 1024, device=None, recurrent_state: str = "carry") -> ClosedLoopOutcome:
     """Replay every window of ``dataset`` once, replanning after each step (module docstring).
 
     Each batch of windows from ``dataset.iter_windows(batch_size)`` is one
     :class:`~ddn_rl.envs.replay.WindowReplayEnv`; ``env.rollout(T, policy)`` plays it, the system in eval
-    mode and without gradients.
+    mode and without gradients. ``recurrent_state``: ``"carry"`` P's state along the true steps (the env
+    gets a primer of it, so the rollout passes it from step to step) or ``"reset"`` it before every replan
+    (:class:`~ddn_rl.planners.replanning.ReplanningPolicy`).
     """
-    policy = ReplanningPolicy(system)
+    policy = ReplanningPolicy(system, recurrent_state=recurrent_state)
+    primer = recurrent_state_primer_for(system) if recurrent_state == "carry" else None
     gts, actions, videos, windows = [], [], [], []
     with _evaluating(system):
         for batch in dataset.iter_windows(batch_size):
             env = WindowReplayEnv(batch if device is None else batch.to(device), int(dataset.num_actions))
+            if primer is not None:
+                from torchrl.envs import TransformedEnv
+
+                env = TransformedEnv(env, primer.clone())
             rollout = env.rollout(env.horizon, policy=policy, break_when_any_done=False)
             if rollout.shape != batch.shape:
                 raise RuntimeError(f"the closed-loop rollout has shape {tuple(rollout.shape)}, expected {tuple(batch.shape)}")

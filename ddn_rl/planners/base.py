@@ -176,7 +176,10 @@ class LatentMPCPlanner(MPCPlannerBase):
         ``td`` holds the start (``observation`` or latent ``state``) and the goal
         (``goal_observation`` or ``goal_state``), optionally ``prev_action`` and ``recurrent_state``.
         Writes ``plan [*B, T]``, ``plan_states [*B, T+1, L]``, ``plan_score [*B]``,
-        ``plans [*B, K, T]``, ``plans_score [*B, K]`` and, where P is used, ``plan_log_prob [*B]``.
+        ``plans [*B, K, T]``, ``plans_score [*B, K]`` and, where P is used, ``plan_log_prob [*B]`` and
+        ``plan_recurrent_state [*B, layers, H]``: P's state after its first step, which depends on the
+        inputs of that step only (not on the action chosen), so a receding-horizon loop that takes a true
+        step next passes it on as ``recurrent_state`` with that step as ``prev_action``.
         """
         horizon = self.horizon if horizon is None else positive_int("horizon", horizon)
         if td.batch_size.numel() == 0:
@@ -193,6 +196,8 @@ class LatentMPCPlanner(MPCPlannerBase):
         }
         if self.search.uses_prior:
             out["plan_log_prob"] = result["plans_log_prob"][:, 0]
+            if result.get("root_hidden") is not None:
+                out["plan_recurrent_state"] = result["root_hidden"]
         shape = start.batch_shape
         for key, value in out.items():
             td.set(key, value.reshape(*shape, *value.shape[1:]))
