@@ -85,14 +85,16 @@ def _first_step(batches: list, count: int):
     return torch.cat(batches).numpy() if batches and len(batches) == count else None
 
 
-def collect_plans(system, dataset, batch_size: int = 1024, device=None, extra_keys=(), shard=None, on_batch=None) -> PlanningOutcome:
+def collect_plans(system, dataset, batch_size: int = 1024, device=None, extra_keys=(), shard=None, on_batch=None,
+                  horizon: int | None = None) -> PlanningOutcome:
     """Plan every window of ``dataset`` once and return ground truth and plans.
 
     The one planning pass over a split: the recipes' evaluation and the training loop's validation
     both use it. ``shard=(rank, world_size)`` plans only that rank's block of windows (the caller
     gathers the ranks' outcomes; an empty block gives an empty outcome). ``on_batch(batch)`` is
     called with each window batch just before it is planned, in eval mode and without gradients (the
-    validation adds up the loss there).
+    validation adds up the loss there). ``horizon`` is written into each query (``td["horizon"]``) for a
+    system that plans any length (the validation of windows of several lengths).
     """
     windows, tasks, gts, preds, videos, top, top_score, top_weight = [], [], [], [], [], [], [], []
     with _evaluating(system):
@@ -100,6 +102,8 @@ def collect_plans(system, dataset, batch_size: int = 1024, device=None, extra_ke
             if on_batch is not None:
                 on_batch(batch)
             td = planning_query(batch, extra_keys)
+            if horizon is not None:
+                td.set("horizon", torch.full(td.batch_size, int(horizon), dtype=torch.long))
             if device is not None:
                 td = td.to(device)
             planned = system.plan(td)

@@ -112,11 +112,17 @@ class DDNSystem(PlanningSystem):
         """Measure T's goal variance on ``data`` (validation windows) for the likelihood plan score.
 
         Called by the training loop before each validation; the result is saved with the weights.
-        Returns the variances per step to go, or None for a model without T.
+        Returns the variances per step to go, or None for a model without T. Windows of several
+        lengths (``data.by_horizon``) are measured on the longest length's windows, which give ``σ²_r``
+        for every ``r`` a shorter plan needs.
         """
         if self.ddn.forward_dynamics is None:
             return None
         from ddn_rl.planners.calibration import calibrate_goal_variance
+
+        by_horizon = getattr(data, "by_horizon", None)
+        if by_horizon is not None:
+            data = by_horizon[max(by_horizon)]
 
         return calibrate_goal_variance(self.ddn, data.iter_windows(batch_size))
 

@@ -252,6 +252,7 @@ class TrainingRun:
 
     def _begin_epoch(self) -> None:
         self._sums: dict[str, torch.Tensor] = {}
+        self._ragged: set[str] = set()  # entries whose shape changes between batches (per-step vectors of several lengths)
         self._seen, self._step, self._loss = 0, 0, None
         self._t0 = time.perf_counter()
 
@@ -285,7 +286,14 @@ class TrainingRun:
         entries = dict(entries)
         self._loss = entries.pop("loss").detach()
         for key, value in entries.items():
+            if key in self._ragged:
+                continue
             value = value.detach()
+            if key in self._sums and self._sums[key].shape != value.shape:
+                # a per-step diagnostic of batches of several lengths (MixedHorizonWindows): no epoch mean
+                self._ragged.add(key)
+                del self._sums[key]
+                continue
             self._sums[key] = self._sums[key] + value if key in self._sums else value.clone()
 
     def end_epoch(self) -> dict[str, Any]:

@@ -40,7 +40,36 @@ def evaluate_windows(system, data, batch_size: int = 256, with_loss: bool = True
     ``seed``, so every validation sees the same shuffles) with :func:`~ddn_rl.metrics.walkthrough_metrics`.
     ``keep_plans`` (a dict) receives the gathered plans (``pred``, ``gt``, ``window``, ``task``, ``video``) of
     systems that plan, for the dashboards (:mod:`ddn_rl.training.dashboard`).
+
+    Windows of several lengths (``data.by_horizon``: a :class:`~ddn_rl.data.mixed_horizon.MixedHorizonWindows`)
+    are validated one length at a time, each planned with its own horizon (``td["horizon"]``); every metric
+    is then the mean over all windows (each length weighted by its windows), ``horizon_<T>/success_rate`` and
+    ``horizon_<T>/mean_accuracy`` are added, and ``keep_plans`` gets the shortest length's plans.
     """
+    by_horizon = getattr(data, "by_horizon", None)
+    if by_horizon is not None:
+        return _evaluate_mixed(system, by_horizon, batch_size, with_loss, seed, keep_plans)
+    return _evaluate_one(system, data, batch_size, with_loss, seed, keep_plans)
+
+
+def _evaluate_mixed(system, by_horizon, batch_size, with_loss, seed, keep_plans) -> dict[str, Any]:
+    """:func:`evaluate_windows` over ``{T: dataset}``: every length planned with its own horizon, window-weighted means."""
+    if not getattr(system, "supports_planning", True):
+        raise ValueError("validation on windows of several lengths plans each length; this system only orders walkthrough clips")
+    parts = {}
+    for i, (horizon, data) in enumerate(sorted(by_horizon.items())):
+        parts[horizon] = _evaluate_one(system, data, batch_size, with_loss, seed, keep_plans if i == 0 else None, horizon=horizon)
+    total = sum(p["windows"] for p in parts.values())
+    shared = [k for k, v in parts[min(parts)].items() if isinstance(v, float) and all(k in p for p in parts.values())]
+    metrics: dict[str, Any] = {k: sum(p[k] * p["windows"] for p in parts.values()) / total for k in shared}
+    metrics["windows"] = int(total)
+    for horizon, p in parts.items():
+        metrics[f"horizon_{horizon}/success_rate"] = p["success_rate"]
+        metrics[f"horizon_{horizon}/mean_accuracy"] = p["mean_accuracy"]
+    return metrics
+
+
+def _evaluate_one(system, data, batch_size, with_loss, seed, keep_plans, horizon: int | None = None) -> dict[str, Any]:
     import numpy as np
 
     from ddn_rl.evaluation.evaluate import collect_orders, collect_plans
@@ -60,7 +89,7 @@ def evaluate_windows(system, data, batch_size: int = 256, with_loss: bool = True
 
     plans = getattr(system, "supports_planning", True)
     if plans:
-        outcome = collect_plans(system, data, batch_size, device=device, shard=shard, on_batch=add_loss)
+        outcome = collect_plans(system, data, batch_size, device=device, shard=shard, on_batch=add_loss, horizon=horizon)
         pred, gt = outcome.pred, outcome.gt
         ids = (outcome.window, outcome.task, outcome.video) if keep_plans is not None else None
     else:
