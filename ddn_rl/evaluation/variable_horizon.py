@@ -68,11 +68,12 @@ def _cat(parts: list) -> torch.Tensor | None:
 
 
 def collect_length_candidates(systems, datasets: Mapping[int, Any], batch_size: int = 1024, device=None,
-                              goal_variances: Mapping[int, torch.Tensor] | None = None, lengths=None) -> MixedLengthOutcome:
+                              goal_variances: Mapping[int, torch.Tensor] | None = None, lengths=None, stop_head=None,
+                              length_head=None) -> MixedLengthOutcome:
     """Plan every window of every dataset once for every length of ``lengths`` (default: the datasets' horizons).
 
-    ``systems`` and ``goal_variances`` as in :func:`~ddn_rl.planners.horizon.plan_every_length`; the
-    systems are in eval mode and without gradients.
+    ``systems``, ``goal_variances``, ``stop_head`` and ``length_head`` as in
+    :func:`~ddn_rl.planners.horizon.plan_every_length`; the systems are in eval mode and without gradients.
     """
     lengths = check_lengths(list(datasets) if lengths is None else list(lengths))
     outside = sorted(set(datasets) - set(lengths))
@@ -88,7 +89,7 @@ def collect_length_candidates(systems, datasets: Mapping[int, Any], batch_size: 
                 td = planning_query(batch)
                 if device is not None:
                     td = td.to(device)
-                parts.append(plan_every_length(systems, td, lengths, goal_variances))
+                parts.append(plan_every_length(systems, td, lengths, goal_variances, stop_head=stop_head, length_head=length_head))
                 gt = torch.full((batch.shape[0], t_max), -1, dtype=torch.long)
                 gt[:, :horizon] = batch["action"].to("cpu").long()
                 gts.append(gt)
@@ -99,7 +100,8 @@ def collect_length_candidates(systems, datasets: Mapping[int, Any], batch_size: 
         raise ValueError("the datasets have no windows to evaluate")
     candidates = LengthCandidates(lengths, torch.cat([p.plans for p in parts]), log_prob=_cat([p.log_prob for p in parts]),
                                   distance=_cat([p.distance for p in parts]), score=_cat([p.score for p in parts]),
-                                  latent_dim=parts[0].latent_dim)
+                                  latent_dim=parts[0].latent_dim, stop_log_prob=_cat([p.stop_log_prob for p in parts]),
+                                  length_log_prob=_cat([p.length_log_prob for p in parts]))
     as_numpy = lambda xs: None if _cat(xs) is None else _cat(xs).numpy()  # noqa: E731
     return MixedLengthOutcome(gt=torch.cat(gts).numpy(), gt_length=torch.cat(gt_lengths).numpy(), candidates=candidates,
                               video=as_numpy(videos), window=as_numpy(windows))

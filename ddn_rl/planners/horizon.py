@@ -20,7 +20,14 @@ it; :func:`choose_length` then picks a length per query by a **rule** (docs/vari
   length, ``‖x̂_T − x_g‖² / (L σ²_T)``: a longer rollout is allowed to end as much farther from the goal
   as T's rollouts of true plans of that length do;
 - ``nearest`` (retrieval): the length of the nearest training window over the indexes of every length
-  (the largest ``plan_score``, minus the distance).
+  (the largest ``plan_score``, minus the distance);
+- ``learned_stop`` (DDN, T and P, or P alone): the plan's log-probability with a learned end token,
+  ``Σ log P + log p(stop at T) + Σ_{t<T} log(1 − p(stop at t))``, the stop probabilities from a
+  :class:`~ddn_rl.modules.length_heads.StopHead` read along the plan (``stop_head``): P's joint
+  probability of the actions *and* of ending after the last one;
+- ``length_head`` (any system): the most likely length under a
+  :class:`~ddn_rl.modules.length_heads.LengthHead` (a classifier of the number of steps from the start and
+  goal observations, ``length_head``), whatever the plans.
 
 For DDN each length is planned with its own calibration (``goal_variances[T]``, swapped into the
 network while that length is searched, :func:`~ddn_rl.planners.calibration.goal_variance_in_use`).
@@ -67,6 +74,8 @@ LENGTH_RULES = {
     "epsilon": ("distance",),
     "epsilon_relative": ("distance",),
     "nearest": ("score",),
+    "learned_stop": ("log_prob", "stop_log_prob"),
+    "length_head": ("length_log_prob",),
 }
 #: the stopping rules: the first length within a threshold (the others: the best score)
 STOP_RULES = ("epsilon", "epsilon_relative")
@@ -74,7 +83,8 @@ STOP_RULES = ("epsilon", "epsilon_relative")
 PRIOR_RULES = ("likelihood", "log_prob")
 #: what each need is, in error messages
 NEEDS = {"log_prob": "Σ log P of its plans (an action prior P)", "distance": "T's predicted states (forward dynamics)",
-         "score": "a plan score (plan_score)"}
+         "score": "a plan score (plan_score)", "stop_log_prob": "a learned stop (stop_head: a StopHead fitted on its DDN)",
+         "length_log_prob": "a length head (length_head: a LengthHead fitted on windows of several lengths)"}
 
 
 def check_lengths(lengths: Sequence[int], name: str = "lengths") -> tuple[int, ...]:
@@ -128,7 +138,9 @@ class LengthCandidates:
 
     ``plans [B, L, t_max]`` int64, ``-1`` past each length; ``log_prob [B, L]``: ``Σ log P`` of each plan
     (None without P); ``distance [B, L]``: ``‖x̂_T − x_g‖² / latent_dim`` of its predicted end (None
-    without T); ``score [B, L]``: the system's ``plan_score`` (None if it gives none); ``latent_dim``.
+    without T); ``score [B, L]``: the system's ``plan_score`` (None if it gives none); ``latent_dim``;
+    ``stop_log_prob [B, L]``: ``log p(length = T)`` of each plan under a learned stop (None without one);
+    ``length_log_prob [B, L]``: the length head's log-probability of each length (None without one).
     """
 
     lengths: tuple[int, ...]
@@ -137,6 +149,8 @@ class LengthCandidates:
     distance: torch.Tensor | None = None
     score: torch.Tensor | None = None
     latent_dim: int | None = None
+    stop_log_prob: torch.Tensor | None = None
+    length_log_prob: torch.Tensor | None = None
 
     def plan_at(self, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(plans [B, t_max], lengths [B])`` of the chosen length index per query."""
@@ -164,19 +178,23 @@ def _uses_dynamics(system, length: int) -> bool:
 
 @torch.no_grad()
 def plan_every_length(systems, td: TensorDictBase, lengths: Sequence[int],
-                      goal_variances: Mapping[int, torch.Tensor] | None = None) -> LengthCandidates:
+                      goal_variances: Mapping[int, torch.Tensor] | None = None, stop_head=None,
+                      length_head=None) -> LengthCandidates:
     """Plan the ``[B]`` queries of ``td`` (``observation``, ``goal_observation``) once for every length.
 
     ``systems``: one system that plans any length (``td["horizon"]``: DDN, its ablations, diffusion) or
     ``{length: system}`` (retrieval: one index per length). ``goal_variances``: ``{T: σ²_r [T]}`` for a
-    DDN, used while length ``T`` is searched (and by the ``likelihood`` rule).
+    DDN, used while length ``T`` is searched (and by the ``likelihood`` rule). ``stop_head``: a
+    :class:`~ddn_rl.modules.length_heads.StopHead` fitted on the system's DDN, read along each plan
+    (``stop_log_prob``); ``length_head``: a :class:`~ddn_rl.modules.length_heads.LengthHead` of these
+    lengths (``length_log_prob``).
     """
     lengths = check_lengths(lengths)
     if td.batch_dims != 1 or td.batch_size[0] == 0:
         raise PlanningInputError(f"plan_every_length plans a non-empty [B] batch of queries, got batch size {tuple(td.batch_size)}")
     b, t_max = td.batch_size[0], lengths[-1]
     plans = torch.full((b, len(lengths), t_max), -1, dtype=torch.long)
-    found: dict[str, list] = {"log_prob": [], "distance": [], "score": []}
+    found: dict[str, list] = {"log_prob": [], "distance": [], "score": [], "stop_log_prob": []}
     latent_dim = None
     for length in lengths:
         system = _system_for(systems, length)
@@ -204,11 +222,33 @@ def plan_every_length(systems, td: TensorDictBase, lengths: Sequence[int],
                 latent_dim = int(end.shape[-1])
                 distance = ((end - goal).pow(2).sum(-1) / latent_dim).to("cpu").float()
             found["distance"].append(distance)
+            found["stop_log_prob"].append(None if stop_head is None else _stop_log_prob(system, stop_head, td, plan))
         finally:
             if was_training:
                 system.train()
     stacked = {k: torch.stack(v, dim=1) if all(x is not None for x in v) else None for k, v in found.items()}
+    if length_head is not None:
+        obs, goal = _query_observations(td, length_head)
+        stacked["length_log_prob"] = length_head.log_prob_of(obs, goal, lengths).to("cpu").float()
     return LengthCandidates(lengths, plans, latent_dim=latent_dim, **stacked)
+
+
+def _query_observations(td: TensorDictBase, module) -> tuple[torch.Tensor, torch.Tensor]:
+    device = next(module.buffers(), torch.empty(0)).device
+    return td.get("observation").to(device), td.get("goal_observation").to(device)
+
+
+def _stop_log_prob(system, stop_head, td: TensorDictBase, plan: torch.Tensor) -> torch.Tensor:
+    """``[B]`` ``log p(length = T)`` of the ``[B, T]`` plans under ``stop_head`` read along them on the system's DDN."""
+    from ddn_rl.modules.length_heads import stop_features
+
+    ddn = getattr(system, "ddn", None)
+    if ddn is None or ddn.conjugate_dynamics is None:
+        raise PlanningInputError(f"a learned stop reads P's state along the plan; {type(system).__name__} has no DDN with an action prior P")
+    obs, goal = _query_observations(td, ddn)
+    with torch.no_grad():
+        logits = stop_head(stop_features(ddn, obs, goal, plan.to(obs.device).long()))
+    return stop_head.length_log_prob(logits).to("cpu").float()
 
 
 def _needed(candidates: LengthCandidates, rule: str) -> None:
@@ -247,6 +287,10 @@ def length_scores(candidates: LengthCandidates, rule: str, goal_variances: Mappi
         scores = candidates.score.clone()
     elif rule == "log_prob":
         scores = candidates.log_prob.clone()
+    elif rule == "learned_stop":
+        scores = candidates.log_prob + candidates.stop_log_prob
+    elif rule == "length_head":
+        scores = candidates.length_log_prob.clone()
     else:
         variance = _goal_variance(candidates, rule, goal_variances)
         dim = candidates.latent_dim
@@ -286,14 +330,17 @@ class VariableHorizonPlanner:
         goal_variances: ``{T: σ²_r [T]}`` (DDN; needed by ``likelihood``).
         epsilon: the threshold of a stopping rule (``epsilon``, ``epsilon_relative``).
         length_log_prior: ``[L]`` log-shares of the lengths (:func:`length_log_prior`).
+        stop_head: a :class:`~ddn_rl.modules.length_heads.StopHead` of the system's DDN (``learned_stop``).
+        length_head: a :class:`~ddn_rl.modules.length_heads.LengthHead` of ``lengths`` (``length_head``).
 
     ``plan(td)`` writes ``plan [B, t_max]`` (``-1`` past the chosen length), ``plan_length [B]`` and
     ``plans_by_length [B, L, t_max]``.
     """
 
     def __init__(self, systems, lengths: Sequence[int], rule: str = "likelihood", goal_variances: Mapping[int, Any] | None = None,
-                 epsilon: float | None = None, length_log_prior: torch.Tensor | None = None):
+                 epsilon: float | None = None, length_log_prior: torch.Tensor | None = None, stop_head=None, length_head=None):
         self.systems = systems
+        self.stop_head, self.length_head = stop_head, length_head
         self.lengths = check_lengths(lengths)
         self.rule, with_prior = parse_rule(rule)
         if with_prior and length_log_prior is None:
@@ -303,7 +350,8 @@ class VariableHorizonPlanner:
         self.epsilon = epsilon
 
     def plan(self, td: TensorDictBase) -> TensorDictBase:
-        found = plan_every_length(self.systems, td, self.lengths, self.goal_variances)
+        found = plan_every_length(self.systems, td, self.lengths, self.goal_variances, stop_head=self.stop_head,
+                                  length_head=self.length_head)
         index = choose_length(found, self.rule, goal_variances=self.goal_variances, epsilon=self.epsilon, log_prior=self.log_prior)
         plan, length = found.plan_at(index)
         device = td.device
