@@ -13,14 +13,19 @@ defaults:
 t_min: 3                 # the shortest length: test windows of every length t_min … t_max, and the lengths planned
 t_max: 6
 train_horizon: 3         # the windows a trainable system is trained on when no checkpoint is given (one model plans every length)
+train_horizons: null     # e.g. [3, 4, 5, 6]: train on the windows of all these lengths instead (one length per batch, in proportion)
 seed: 0
 systems: [ddn, ddn_no_t, retrieval]
 # {system: [rule, ...]}: the length rules scored (docs/variable_horizon.md); the known-length row is always added;
 # the rules of systems not in `systems` are not used (add one with +rules.<system>=[...])
 rules:
-  ddn: [likelihood, likelihood+prior, epsilon, epsilon_relative]
-  ddn_no_t: [log_prob, log_prob+prior]
-  retrieval: [nearest]
+  ddn: [likelihood, likelihood+prior, epsilon, epsilon_relative, learned_stop, length_head]
+  ddn_no_t: [log_prob, log_prob+prior, learned_stop, length_head]
+  retrieval: [nearest, length_head]
+# the heads of learned_stop (one per system, on its DDN's P) and length_head (one for every system), fitted on the
+# training windows of every length t_min … t_max, the best epoch on their validation windows (ddn_rl/training/length_heads.py)
+stop_head: {epochs: 3, lr: 1.0e-3, batch_size: 256, hidden: 64}
+length_head: {epochs: 5, lr: 1.0e-3, batch_size: 256, hidden: 128}
 # {system: {key: value}} merged into ddn_rl/conf/model/<system>.yaml; retrieval plans its own lengths only, so it needs no clips
 model_overrides:
   retrieval: {walkthrough_index: false}

@@ -1,7 +1,12 @@
 """Planning with an unknown horizon: test windows of every length in ``[t_min, t_max]``, planned without their length.
 
 Each system is trained once (on ``train_horizon``-step windows, model selection on that horizon's
-validation split) or loaded from ``checkpoints``; retrieval is indexed once per length. Every test window
+validation split; or, with ``train_horizons: [3, 4, 5, 6]``, on the windows of every one of those lengths,
+one length per batch in proportion to their windows, selected on the validation windows of the same
+lengths: :class:`~ddn_rl.data.mixed_horizon.MixedHorizonWindows`) or loaded from ``checkpoints``;
+retrieval is indexed once per length. The rules ``learned_stop`` (a stop head on a DDN's P) and
+``length_head`` (a classifier of the length from start and goal, shared by every system) fit their
+head on the training windows of every length planned, selected on the validation windows of those lengths. Every test window
 of every length (the test split curated at each horizon: windows of several lengths of the same
 videos) is then planned for **every** length of the range, and each of the system's length rules
 (``rules.<system>``, docs/variable_horizon.md) picks one:
@@ -11,7 +16,9 @@ videos) is then planned for **every** length of the range, and each of the syste
   (the shortest plan whose predicted end is within ε of the goal, ε chosen on validation windows),
   ``epsilon_relative`` (the same with the distance over σ²_T);
 - DDN w/o T: ``log_prob`` (Σ log P), ``log_prob+prior``;
-- retrieval: ``nearest`` (the nearest training window over the indexes of every length).
+- retrieval: ``nearest`` (the nearest training window over the indexes of every length);
+- any DDN with P: ``learned_stop`` (Σ log P + log p(length = T) of a learned end token); any system:
+  ``length_head`` (the most likely length from the start and goal observations).
 
 Every system also gets the **known-length** row (each window planned with its true length, from the same
 search): the reference. The table has the length accuracy, the mean length error and SR / mAcc / mIoU over
@@ -52,7 +59,10 @@ LABELS = {"length_accuracy": "length acc", "length_error": "length error (steps)
 #: systems indexed once per length instead of trained
 PER_LENGTH = ("retrieval",)
 RULE_LABELS = {"known": "known T (reference)", "likelihood": "likelihood", "likelihood+prior": "likelihood + length prior",
-               "epsilon": "ε-stop", "epsilon_relative": "ε-stop, relative to σ²_T", "log_prob": "Σ log P", "log_prob+prior": "Σ log P + length prior", "nearest": "nearest window"}
+               "epsilon": "ε-stop", "epsilon_relative": "ε-stop, relative to σ²_T", "log_prob": "Σ log P", "log_prob+prior": "Σ log P + length prior", "nearest": "nearest window",
+               "learned_stop": "learned stop (Σ log P + log p(stop))", "length_head": "length head"}
+#: the options of each head's fit (ddn_rl/training/length_heads.py)
+HEAD_OPTIONS = ("epochs", "lr", "batch_size", "hidden")
 
 
 def _integer(cfg: DictConfig, key: str, low: int) -> int:
@@ -72,6 +82,19 @@ def check_options(cfg: DictConfig) -> dict:
     if t_min == t_max:
         raise ValueError(f"t_min = t_max = {t_min}: one length is the known horizon; give a range (e.g. t_min=3 t_max=6)")
     train_horizon = _integer(cfg, "train_horizon", 1)
+    train_horizons = None
+    if cfg.get("train_horizons") is not None:
+        from ddn_rl.data.mixed_horizon import check_train_horizons
+
+        listed = OmegaConf.to_container(cfg.train_horizons, resolve=True) if OmegaConf.is_config(cfg.train_horizons) else cfg.train_horizons
+        train_horizons = list(check_train_horizons(listed))
+        if len(train_horizons) < 2:
+            raise ValueError(f"train_horizons: {train_horizons} is one horizon; use train_horizon={train_horizons[0]} (or list several)")
+    for head in ("stop_head", "length_head"):
+        options = config_mapping(cfg, head, "{epochs, lr, batch_size, hidden}")
+        unknown = sorted(set(options) - set(HEAD_OPTIONS))
+        if unknown:
+            raise ValueError(f"{head}: unknown keys {unknown}; expected {list(HEAD_OPTIONS)}")
     systems = list(cfg.systems or [])
     if not systems or len(set(systems)) != len(systems):
         raise ValueError(f"systems: expected a non-empty list of distinct system names, got {systems}")
@@ -97,7 +120,7 @@ def check_options(cfg: DictConfig) -> dict:
     confidence = cfg.get("confidence")
     if isinstance(confidence, bool) or not isinstance(confidence, (int, float)) or not 0.0 < float(confidence) < 1.0:
         raise ValueError(f"confidence: must be a number in (0, 1), got {confidence!r}")
-    return {"lengths": list(range(t_min, t_max + 1)), "train_horizon": train_horizon, "systems": systems,
+    return {"lengths": list(range(t_min, t_max + 1)), "train_horizon": train_horizon, "train_horizons": train_horizons, "systems": systems,
             "rules": {name: list(rules.get(name) or []) for name in systems}, "checkpoints": checkpoints}
 
 
@@ -146,12 +169,18 @@ def build_systems(cfg: DictConfig, opts: dict, splits: dict, run_dir: Path, devi
                 splits[system.horizon] = {**splits.get(system.horizon, {}), **load_splits(cfg, system.horizon, ("train",))}
             own = splits[system.horizon]["train"]
             digest = dataset_digest(own)
-            if payload.get("data_digest") not in (None, digest):
+            if payload.get("data_digest") not in (None, digest) and not str(payload.get("data_digest")).startswith("mixed-"):
                 raise ValueError(f"checkpoints.{name}: {path} was trained on data {payload['data_digest']}, but these data.* options "
                                  f"curate {digest} at T={system.horizon}; pass the options it was trained on (e.g. data.features)")
             system.fit(own)  # non-gradient state (e.g. observation statistics), where a system has some
             record = {"system": name, "checkpoint": path, "data_digest": payload.get("data_digest"),
                       "trained_on": f"{system.horizon}-step windows (the checkpoint)"}
+        elif opts["train_horizons"] is not None:
+            horizons = opts["train_horizons"]
+            mixed = mixed_splits(cfg, splits, horizons)
+            system, record = train_or_load(name, config, optim, mixed, horizons[-1], run_dir / "runs" / name, seed=int(cfg.seed),
+                                           device=device, progress=bool(cfg.progress))
+            record["trained_on"] = f"windows of {horizons[0]}–{horizons[-1]} steps ({mixed['train'].windows_per_horizon})"
         else:
             h = opts["train_horizon"]
             if "val" not in splits.get(h, {}):  # a training horizon outside the lengths
@@ -167,6 +196,49 @@ def build_systems(cfg: DictConfig, opts: dict, splits: dict, run_dir: Path, devi
     return systems, records
 
 
+def mixed_splits(cfg: DictConfig, splits: dict, horizons) -> dict:
+    """``{"train", "val"}``: the windows of every horizon of ``horizons`` as :class:`MixedHorizonWindows`
+    (splits of horizons outside the lengths curated and loaded here)."""
+    from ddn_rl.data.mixed_horizon import MixedHorizonWindows
+
+    for h in horizons:
+        if "val" not in splits.get(h, {}) or "train" not in splits.get(h, {}):
+            splits[h] = {**splits.get(h, {}), **load_splits(cfg, h, ("train", "val"))}
+    return {split: MixedHorizonWindows({h: splits[h][split] for h in horizons}, batch_size=int(cfg.batch_size)) for split in ("train", "val")}
+
+
+def fit_heads(cfg: DictConfig, opts: dict, systems: dict, splits: dict, device) -> tuple[dict, object, dict]:
+    """``({name: StopHead}, LengthHead or None, {head: record})``: the heads the rules need, fitted on the
+    training windows of every length planned and selected on their validation windows."""
+    from ddn_rl.training.length_heads import fit_length_head, fit_stop_head
+
+    rules = opts["rules"]
+    need_stop = [name for name in opts["systems"] if "learned_stop" in rules[name]]
+    need_length = any("length_head" in rules[name] for name in opts["systems"])
+    if not need_stop and not need_length:
+        return {}, None, {}
+    mixed = mixed_splits(cfg, splits, opts["lengths"])
+    stop_heads, records = {}, {}
+    for name in need_stop:
+        system = systems[name]
+        ddn = getattr(system, "ddn", None) if not isinstance(system, dict) else None
+        if ddn is None or ddn.conjugate_dynamics is None:
+            raise ValueError(f"rules.{name}: learned_stop reads a stop from a DDN's action prior P; {name} has none")
+        t0 = time.perf_counter()
+        stop_heads[name], record = fit_stop_head(ddn, mixed["train"], mixed["val"], seed=int(cfg.seed),
+                                                 **config_mapping(cfg, "stop_head", "{epochs, lr, batch_size, hidden}"))
+        records[f"stop_head/{name}"] = {**record, "fit_s": time.perf_counter() - t0}
+        log.info("%s: stop head, best epoch %d, validation NLL %.4f", name, record["best_epoch"], record["val_loss"])
+    length_head = None
+    if need_length:
+        t0 = time.perf_counter()
+        length_head, record = fit_length_head(mixed["train"], mixed["val"], seed=int(cfg.seed), device=device,
+                                              **config_mapping(cfg, "length_head", "{epochs, lr, batch_size, hidden}"))
+        records["length_head"] = {**record, "fit_s": time.perf_counter() - t0}
+        log.info("length head: best epoch %d, validation accuracy %.4f", record["best_epoch"], record["val_accuracy"])
+    return stop_heads, length_head, records
+
+
 def load_splits(cfg: DictConfig, horizon: int, which) -> dict:
     from ddn_rl.pipeline import make_splits
 
@@ -180,7 +252,7 @@ def has_dynamics(system) -> bool:
     return ddn is not None and ddn.forward_dynamics is not None
 
 
-def calibrate(system, name: str, rules: list, splits: dict, lengths: list, cfg: DictConfig, device, log_prior) -> dict:
+def calibrate(system, name: str, rules: list, splits: dict, lengths: list, cfg: DictConfig, device, log_prior, heads=None) -> dict:
     """What a DDN with T needs from validation: σ²_r per length, ε of each stopping rule, and each rule's
     validation length accuracy."""
     import torch
@@ -195,7 +267,8 @@ def calibrate(system, name: str, rules: list, splits: dict, lengths: list, cfg: 
                  for t in lengths}
     out = {"goal_variances": variances, "epsilon": {}, "val_length_accuracy": {}}
     if rules:
-        val = collect_length_candidates(system, {t: splits[t]["val"] for t in lengths}, int(cfg.eval_batch_size), device, variances)
+        val = collect_length_candidates(system, {t: splits[t]["val"] for t in lengths}, int(cfg.eval_batch_size), device, variances,
+                                        **(heads or {}))
         true_index = torch.as_tensor(val.gt_length - lengths[0])
         for rule in rules:
             if rule in STOP_RULES:
@@ -206,7 +279,7 @@ def calibrate(system, name: str, rules: list, splits: dict, lengths: list, cfg: 
     return out
 
 
-def probe_rules(system, name: str, rules: list, test, lengths: list, log_prior, device) -> None:
+def probe_rules(system, name: str, rules: list, test, lengths: list, log_prior, device, heads=None) -> None:
     """Plan two test windows for every length and apply each rule, so that a rule the system cannot use
     (``likelihood`` without T, ``nearest`` without a plan score) fails before the long passes."""
     import torch
@@ -220,7 +293,7 @@ def probe_rules(system, name: str, rules: list, test, lengths: list, log_prior, 
         def iter_windows(self, batch_size):
             yield first
 
-    probe = collect_length_candidates(system, {int(first["action"].shape[1]): Two()}, 2, device, lengths=lengths)
+    probe = collect_length_candidates(system, {int(first["action"].shape[1]): Two()}, 2, device, lengths=lengths, **(heads or {}))
     variances = {t: torch.ones(t) for t in lengths}
     for rule in rules:  # every rule on the probe: ε = 0 for the stopping rules
         try:
@@ -294,16 +367,18 @@ def run(cfg: DictConfig) -> Path:
     train_counts = {t: int(splits[t]["train"].num_windows) for t in lengths}
     log_prior = length_log_prior(train_counts, lengths)
     systems, records = build_systems(cfg, opts, splits, run_dir, device)
+    stop_heads, length_head, head_records = fit_heads(cfg, opts, systems, splits, device)
+    heads = {name: {"stop_head": stop_heads.get(name), "length_head": length_head} for name in opts["systems"]}
     tests = {t: splits[t]["test"] for t in lengths}
     for name in opts["systems"]:
-        probe_rules(systems[name], name, opts["rules"][name], tests[lengths[0]], lengths, log_prior, device)
+        probe_rules(systems[name], name, opts["rules"][name], tests[lengths[0]], lengths, log_prior, device, heads[name])
     results, calibration, diagnostics = {}, {}, {}
     for name in opts["systems"]:
         system, rules = systems[name], opts["rules"][name]
         t0 = time.perf_counter()
-        calibration[name] = calibrate(system, name, rules, splits, lengths, cfg, device, log_prior)
+        calibration[name] = calibrate(system, name, rules, splits, lengths, cfg, device, log_prior, heads[name])
         variances = calibration[name]["goal_variances"]
-        outcome = collect_length_candidates(system, tests, int(cfg.eval_batch_size), device, variances)
+        outcome = collect_length_candidates(system, tests, int(cfg.eval_batch_size), device, variances, **heads[name])
         plan_s = time.perf_counter() - t0
         diagnostics[name] = length_diagnostics(outcome, variances)
         results[name] = {}
@@ -335,7 +410,7 @@ def run(cfg: DictConfig) -> Path:
     path = write_results(run_dir / "results.json", {
         "feature_source": feature_source, "evaluation": description, "lengths": lengths, "test_windows": num_windows,
         "train_windows": train_counts, "length_prior": log_prior.exp().tolist(), "most_frequent_length_accuracy": mode_share,
-        "results": results, "calibration": calibrated, "diagnostics": diagnostics, "systems": records,
+        "results": results, "calibration": calibrated, "diagnostics": diagnostics, "systems": records, "heads": head_records,
         "model_configs": {name: model_config(cfg, name) for name in opts["systems"]}, "config": OmegaConf.to_container(cfg, resolve=True)})
     print("\n" + text.read_text())
     print(f"results: {path}")

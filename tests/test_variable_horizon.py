@@ -245,7 +245,7 @@ def test_presets_compose_and_bad_options_name_the_key(recipe):
     base = compose()
     opts = recipe.check_options(base)
     assert opts["lengths"] == [3, 4, 5, 6] and opts["systems"] == ["ddn", "ddn_no_t", "retrieval"]
-    assert "epsilon" in opts["rules"]["ddn"] and opts["rules"]["retrieval"] == ["nearest"]
+    assert "epsilon" in opts["rules"]["ddn"] and opts["rules"]["retrieval"] == ["nearest", "length_head"]
     assert recipe.check_options(compose("variable_horizon=smoke"))["lengths"] == [3, 4]
     assert recipe.check_options(compose("systems=[diffusion]"))["rules"] == {"diffusion": []}  # the known-length row only
 

@@ -13,3 +13,5 @@ model_overrides:
   retrieval: {walkthrough_index: false}
   ddn: {latent_dim: 16, hidden_dim: 16, prior_hidden: 16}
   ddn_no_t: {latent_dim: 16, hidden_dim: 16, prior_hidden: 16}
+stop_head: {epochs: 1}
+length_head: {epochs: 1}

@@ -219,8 +219,9 @@ class MixedHorizonWindows:
 
     # ---- sampling ------------------------------------------------------------------------------
     def set_rng(self, generator: torch.Generator | None) -> None:
-        """Draw the schedule and every dataset's batches from ``generator``."""
+        """Draw the schedule and every dataset's batches from ``generator``; the schedule starts a new round."""
         self._rng = generator
+        self.schedule.load_state_dict({})
         for data in self.by_horizon.values():
             if hasattr(data, "set_rng"):
                 data.set_rng(generator)

@@ -72,7 +72,7 @@ def _fit(head, train, val, loss_of, epochs: int, lr: float, batch_size: int, see
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
-            total += float(loss)
+            total += float(loss.detach())
         head.eval()
         val_sum, val_right, val_n = 0.0, 0.0, 0
         with torch.no_grad():
