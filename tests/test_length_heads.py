@@ -174,3 +174,19 @@ def test_planning_every_length_reads_the_stop_along_each_plan_and_the_length_hea
     assert out["plan_length"].shape == (4,) and set(out["plan_length"].tolist()) <= {2, 3}
     with pytest.raises(ValueError, match=r"lengths \[5\] were not trained"):
         plan_every_length(system, td, [2, 5], length_head=lengths)
+
+
+def test_the_diffusion_planner_trains_on_mixed_windows_and_plans_the_length_heads_choice():
+    from ddn_rl.evaluation.variable_horizon import choose_plans, collect_length_candidates
+
+    config = {"num_tasks": 3, "hidden_dim": 8, "dim_mults": [1], "task_hidden": 8, "num_samples": 2, "sampling_steps": 2}
+    system = build_system("diffusion", 6, 5, 4, config)
+    data = _mixed(sizes={2: 8, 4: 8})
+    system.fit(data)
+    for t in (2, 4):  # the U-Net keeps the length: a loss on windows of each length
+        loss = sum(v for k, v in system.loss(data.by_horizon[t].sample(4)).items() if k.startswith("loss_"))
+        assert torch.isfinite(loss)
+    head = LengthHead(obs_dim=6, lengths=[2, 4])
+    outcome = collect_length_candidates(system, {t: _mixed("test", {2: 3, 4: 3}).by_horizon[t] for t in (2, 4)}, 8, length_head=head)
+    plan, length = choose_plans(outcome, "length_head")
+    assert plan.shape == (6, 4) and set(length.tolist()) <= {2, 4} and ((plan >= 0).sum(1) == length).all()
