@@ -261,7 +261,10 @@ def test_presets_compose_and_bad_options_name_the_key(recipe):
                             ({"systems": ["ddn", "ddn"]}, "systems"), ({"rules.upn": "nearest"}, "rules.upn"),
                             ({"rules.ddn": ["stop"]}, "rules.ddn"), ({"rules.ddn": ["epsilon+prior"]}, "rules.ddn"),
                             ({"checkpoints": {"retrieval": "a.pt"}}, "checkpoints.retrieval"),
-                            ({"checkpoints": {"ddn": {3: "a.pt"}}}, "checkpoints.ddn"), ({"confidence": 1.5}, "confidence")):
+                            ({"checkpoints": {"ddn": {3: "a.pt"}}}, "checkpoints.ddn"), ({"confidence": 1.5}, "confidence"),
+                            ({"train_horizons": [3, 4, 3]}, "train_horizons: 3 is repeated"), ({"train_horizons": [3]}, "train_horizons"),
+                            ({"train_horizons": []}, "train_horizons"), ({"stop_head": {"epoch": 2}}, "stop_head: unknown keys"),
+                            ({"rules.ddn": ["learned_stop+prior"]}, "rules.ddn")):
         with pytest.raises(ValueError, match=message):
             recipe.check_options(changed(**values))
 
@@ -277,13 +280,15 @@ def test_a_rule_the_system_cannot_use_fails_before_the_long_passes(recipe):
 @pytest.mark.slow  # a recipe subprocess run
 def test_smoke_run_writes_the_table_and_every_rule(tmp_path):
     run_dir = tmp_path / "run"
-    cmd = [sys.executable, str(RECIPE), "variable_horizon=smoke", f"data.cache_root={tmp_path / 'cache'}", f"hydra.run.dir={run_dir}"]
+    cmd = [sys.executable, str(RECIPE), "variable_horizon=smoke", f"data.cache_root={tmp_path / 'cache'}", f"hydra.run.dir={run_dir}",
+           "train_horizons=[3,4]"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=ROOT)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     text = (run_dir / "tables.md").read_text()
     assert "NOT the real CrossTask features" in text and "length acc" in text
     for label in ("DDN: known T (reference)", "DDN: likelihood + length prior", "DDN: ε-stop (ε = ", "DDN w/o T: Σ log P",
-                  "DDN: ε-stop, relative to σ²_T (ε = ", "Retrieval-Based: nearest window", "predicted end's mean"):
+                  "DDN: ε-stop, relative to σ²_T (ε = ", "Retrieval-Based: nearest window", "predicted end's mean",
+                  "DDN: learned stop", "DDN w/o T: learned stop", "Retrieval-Based: length head"):
         assert label in text, label
     results = json.loads((run_dir / "results.json").read_text())
     assert results["lengths"] == [3, 4] and set(results["results"]) == {"ddn", "ddn_no_t", "retrieval"}
@@ -296,3 +301,6 @@ def test_smoke_run_writes_the_table_and_every_rule(tmp_path):
     assert set(results["calibration"]["ddn"]["epsilon"]) == {"epsilon", "epsilon_relative"}
     assert len(results["calibration"]["ddn"]["goal_variance"]["4"]) == 4
     assert results["diagnostics"]["ddn_no_t"]["distance"] is None and len(results["diagnostics"]["ddn"]["distance"]) == 2
+    assert set(results["heads"]) == {"stop_head/ddn", "stop_head/ddn_no_t", "length_head"}
+    assert results["heads"]["length_head"]["windows"] == results["train_windows"]  # fitted on the training windows of every length
+    assert "windows of 3–4 steps" in results["systems"]["ddn"]["trained_on"]
