@@ -61,6 +61,19 @@ def check_train_horizons(values, name: str = "train_horizons") -> tuple[int, ...
     return tuple(sorted(listed))
 
 
+def _digest(dataset) -> str:
+    """One dataset's identity: its ``config_digest``, else its curated cache folder's name, else its report."""
+    value = getattr(dataset, "config_digest", None)
+    if isinstance(value, str) and value:
+        return value
+    cache_path = getattr(dataset, "cache_path", None)
+    if cache_path is not None:
+        from pathlib import Path
+
+        return Path(cache_path).name
+    return hashlib.sha256(json.dumps(getattr(dataset, "report", None), sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
 class HorizonSchedule:
     """Which horizon each batch comes from: rounds of ``ceil(n_T / batch_size)`` batches of each ``T``, shuffled.
 
@@ -207,9 +220,7 @@ class MixedHorizonWindows:
     @property
     def config_digest(self) -> str:
         """A digest of every dataset's digest and its horizon (what a checkpoint of a mixed training records)."""
-        from ddn_rl.training.checkpoint import dataset_digest
-
-        parts = {str(t): dataset_digest(d) for t, d in self.by_horizon.items()}
+        parts = {str(t): _digest(d) for t, d in self.by_horizon.items()}
         return "mixed-" + hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:16]
 
     @property
