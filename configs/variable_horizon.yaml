@@ -24,8 +24,8 @@ rules:
   retrieval: [nearest, length_head]
 # the heads of learned_stop (one per system, on its DDN's P) and length_head (one for every system), fitted on the
 # training windows of every length t_min … t_max, the best epoch on their validation windows (ddn_rl/training/length_heads.py)
-stop_head: {epochs: 3, lr: 1.0e-3, batch_size: 256, hidden: 64}
-length_head: {epochs: 5, lr: 1.0e-3, batch_size: 256, hidden: 128}
+stop_head: {epochs: 10, lr: 1.0e-3, batch_size: 256, hidden: 64}
+length_head: {epochs: 15, lr: 1.0e-3, batch_size: 256, hidden: 128}
 # {system: {key: value}} merged into ddn_rl/conf/model/<system>.yaml; retrieval plans its own lengths only, so it needs no clips
 model_overrides:
   retrieval: {walkthrough_index: false}
