@@ -27,6 +27,7 @@ optim:
   epochs: 20
   val_every: 2            # validate (model selection) every 2 epochs and after the last
   val_batch_size: 1024
+  save_last: best_and_final  # no resume here: last.pt only when it becomes best.pt or ends the run
 # ... and per-system changes: {system: {key: value}}
 optim_overrides: {}
 

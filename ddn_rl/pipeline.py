@@ -34,15 +34,21 @@ def model_config(name: str, overrides: Mapping[str, Any] | None = None, config_d
 
 
 def make_splits(data_cfg: Mapping[str, Any], horizon: int, batch_size: int, cache_root=None, progress: bool = True,
-                splits=("train", "val", "test")) -> dict:
-    """The curated splits of one horizon (curated into the cache on first use)."""
+                splits=("train", "val", "test"), release=None) -> dict:
+    """The curated splits of one horizon (curated into the cache on first use).
+
+    The annotations are parsed once for all the splits (or ``release``, already parsed, is used).
+    """
     from ddn_rl.data.curation import NON_CURATION_KEYS, CurationConfig
-    from ddn_rl.utils.config import build_config
     from ddn_rl.data.dataset import CrossTaskPlanning
+    from ddn_rl.data.releases import load_release
+    from ddn_rl.utils.config import build_config
 
     curation = build_config(CurationConfig, data_cfg, "data", ignore=NON_CURATION_KEYS)
+    release = release if release is not None else load_release(curation)
     return {
-        split: CrossTaskPlanning(split, horizon=horizon, config=curation, root=cache_root, batch_size=batch_size, progress=progress)
+        split: CrossTaskPlanning(split, horizon=horizon, config=curation, root=cache_root, batch_size=batch_size, progress=progress,
+                                 release=release)
         for split in splits
     }
 

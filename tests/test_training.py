@@ -186,6 +186,33 @@ def test_scheduler_early_stopping_and_validation_interval(tmp_path):
     assert lrs[-1] <= lrs[0]
 
 
+def test_save_last_best_and_final_writes_fewer_checkpoints_and_selects_the_same(tmp_path, monkeypatch):
+    """optim.save_last=best_and_final: last.pt only after a best epoch and the final one; the same selection and weights."""
+    import ddn_rl.training.loop as loop
+
+    opt = {**OPTIM, "lr": 1e-9, "epochs": 6, "val_every": 2, "selection": ["success_rate"]}  # a stalled selection
+    written, real = {}, loop.save_checkpoint
+    for mode in ("every_epoch", "best_and_final"):
+        epochs = []
+        monkeypatch.setattr(loop, "save_checkpoint", lambda path, *a, **k: (epochs.append(k["epoch"] + 1), real(path, *a, **k)))
+        system, train, val = make_run()
+        result = train_system(system, train, val, {**opt, "save_last": mode}, tmp_path / mode, progress=False)
+        written[mode] = (epochs, result.best_epoch, weights(system), result.best_checkpoint, result.history)
+    every, fewer = written["every_epoch"], written["best_and_final"]
+    assert every[0] == [1, 2, 3, 4, 5, 6]
+    improved, best = [], None  # the epochs whose validation became the best so far
+    for record in every[4]:
+        if "val/success_rate" in record and (best is None or record["val/success_rate"] > best):
+            improved.append(record["epoch"])
+            best = record["val/success_rate"]
+    assert fewer[0] == sorted(set(improved) | {6}) and len(fewer[0]) < 6
+    assert fewer[1] == every[1] == improved[-1]
+    assert same_weights(every[2], fewer[2])
+    assert load_checkpoint(fewer[3])["epoch"] + 1 == fewer[1]
+    with pytest.raises(ValueError, match="optim.save_last"):
+        resolve_optim({"save_last": "never"})
+
+
 class ConstantPlanner(PlanningSystem):
     trainable = False
 

@@ -20,4 +20,5 @@ val_batch_size: 256
 selection: [success_rate, mean_accuracy]   # best checkpoint: lexicographic; "-loss" = lowest loss
 steps_per_epoch: null    # default: ceil(train windows / batch_size), one pass
 find_unused_parameters: false  # DDP only: true for systems with parameters a step may not use
+save_last: every_epoch   # checkpoints/last.pt after every epoch | best_and_final: only after a best epoch and the final one
 epochs: ${oc.select:epochs,200}  # the recipe's top-level `epochs` (train.yaml, sweep_horizon.yaml); compare.yaml sets it here

@@ -71,7 +71,7 @@ from torchrl.data.replay_buffers.storages import TensorStorage
 from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter, Writer
 
 from ..utils.io import DiskSpaceError, atomic_write_json, is_no_space
-from .annotations import CrossTaskRelease
+from .annotations import AnnotatedRelease, CrossTaskRelease
 from .cache import (
     META_FILE,
     REPORT_FILE,
@@ -375,6 +375,9 @@ class CrossTaskPlanning(BaseDatasetExperienceReplay):
             (``transform`` sees the flat rows, before they are cut into windows).
         verify: checksum verification of the cached files: ``'sampled'`` (default, or
             ``$DDN_RL_CACHE_VERIFY``), ``'full'`` or ``'sizes'``; see :func:`load_cached_split`.
+        release: the parsed annotations of ``config`` (default: parsed here, see
+            :func:`~ddn_rl.data.releases.load_release`); pass one to share a parse across the splits
+            and storage variants of the same annotations (it is only read).
     """
 
     def __init__(
@@ -395,6 +398,7 @@ class CrossTaskPlanning(BaseDatasetExperienceReplay):
         pin_memory: bool = False,
         prefetch: int | None = None,
         verify: str | None = None,
+        release: CrossTaskRelease | AnnotatedRelease | None = None,
     ):
         if split not in SPLITS:
             raise ConfigError(f"split: {split!r} is not one of {', '.join(map(repr, SPLITS))}")
@@ -405,7 +409,9 @@ class CrossTaskPlanning(BaseDatasetExperienceReplay):
         self.config = config if config is not None else CurationConfig()
         self.root = resolve_cache_root(root)
         verify = _default_verify(verify)
-        self._cache_path = ensure_curated(self.config, self._horizon, self.root, progress=progress)
+        if release is not None and getattr(release, "dataset", self.config.dataset) != self.config.dataset:
+            raise ConfigError(f"release: holds {release.dataset!r} annotations, but data.dataset is {self.config.dataset!r}")
+        self._cache_path = ensure_curated(self.config, self._horizon, self.root, release=release, progress=progress)
         self._meta, data, self._window_starts = load_cached_split(self._cache_path, split, self._horizon, verify)
         info = self._meta["splits"][split]
         if info["windows"] == 0:

@@ -343,17 +343,28 @@ class TrainingRun:
             state.stale += 1
 
     def _save(self, record: dict) -> None:
-        """``last.pt`` (every rank's sampling state gathered), copied to ``best.pt`` when this epoch is the best."""
+        """``last.pt`` (every rank's sampling state gathered), copied to ``best.pt`` when this epoch is the best;
+        with ``optim.save_last=best_and_final`` only after a best epoch and after the final one."""
         state, paths, epoch = self.state, self.paths, self.epoch
+        is_best = state.best is not None and state.best["epoch"] == epoch + 1
+        if self.cfg["save_last"] == "best_and_final" and not is_best and not self._is_final_epoch():
+            if ddist.current_context().is_main:
+                log_scalars(self.logger, record, step=epoch + 1)
+            return
         rng_states = ddist.all_gather_objects(_resume.rank_state(self.generator, self.train_data))
         if ddist.current_context().is_main:
             extra = {"history": state.history, "best": state.best, "stale": state.stale, "last_val": state.last_val,
                      "global_batch": self.global_batch, "seed": self.seed}
             save_checkpoint(paths.last, self.system, data_digest=paths.digest, optimizer=self.optimizer,
                             scheduler=self.scheduler, rng={"ranks": rng_states}, epoch=epoch, train_config=self.cfg, extra=extra)
-            if state.best is not None and state.best["epoch"] == epoch + 1:
+            if is_best:
                 _resume.atomic_copy(paths.last, paths.best)
             log_scalars(self.logger, record, step=epoch + 1)
+
+    def _is_final_epoch(self) -> bool:
+        """Whether the loop ends after the current epoch (the last one, or early stopping's)."""
+        patience = self.cfg["early_stopping"]
+        return self.epoch + 1 >= self.cfg["epochs"] or (patience is not None and self.state.stale >= patience)
 
     def finish(self) -> TrainResult:
         """Log the final checkpoint as an artifact and say what the run selected."""

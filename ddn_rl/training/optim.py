@@ -28,11 +28,15 @@ from typing import Any, Mapping
 
 from ddn_rl.utils.config import ConfigError, build_config, config_dict
 
-__all__ = ["OPTIMIZERS", "SCHEDULERS", "OptimConfig", "SchedulerConfig", "TrainingConfig", "make_optimizer",
+__all__ = ["OPTIMIZERS", "SAVE_LAST", "SCHEDULERS", "OptimConfig", "SchedulerConfig", "TrainingConfig", "make_optimizer",
            "make_scheduler", "resolve_optim"]
 
 OPTIMIZERS = ("adam", "adamw")
 SCHEDULERS = ("plateau", "none")
+#: ``optim.save_last``: ``last.pt`` after every epoch (a killed run resumes from its last epoch), or only
+#: after an epoch that is the best so far and after the final one (fewer writes; resume then restarts from
+#: the last of those)
+SAVE_LAST = ("every_epoch", "best_and_final")
 
 
 def _finite(x) -> bool:
@@ -87,10 +91,13 @@ class OptimConfig:
     selection: Any = field(default_factory=lambda: ["success_rate", "mean_accuracy"])
     steps_per_epoch: int | None = None  # default: ceil(train windows / global batch), one pass
     find_unused_parameters: bool = False  # DDP only
+    save_last: str = "every_epoch"  # every_epoch | best_and_final (see SAVE_LAST)
 
     def __post_init__(self):
         if self.name not in OPTIMIZERS:
             raise ConfigError(f"optim.name: {self.name!r} is not one of {list(OPTIMIZERS)}")
+        if self.save_last not in SAVE_LAST:
+            raise ConfigError(f"optim.save_last: {self.save_last!r} is not one of {list(SAVE_LAST)}")
         _check_positive("lr", self.lr)
         _check_positive("weight_decay", self.weight_decay, allow_zero=True)
         _check_positive("grad_clip", self.grad_clip, allow_none=True)
