@@ -41,6 +41,10 @@ num_threads: 1           # torch intra-op threads; null = torch's default (2 her
                          # two spinning OpenMP threads ran ~9x slower than one while other jobs were busy; with
                          # OMP_WAIT_POLICY=PASSIVE (set by the recipe) two threads were ~1.5x faster than one
                          # on a quiet machine. 1 is what docs/results.md was measured with.
+workers: 2               # (T, seed, system) jobs run at once, each in its own process at num_threads (2 suits
+                         # this 2-core machine); 1 = one after another in this process; null = one per CPU.
+                         # The tables are the same for any value: each job is seeded on its own and the
+                         # results are gathered in the sequential order
 progress: false          # a tqdm bar per training run
 keep_checkpoints: false  # the tables are the product; retrieval checkpoints hold the whole index
 reuse_runs: []           # earlier compare run dirs (kept checkpoints): a (T, seed, system) found there is evaluated, not retrained

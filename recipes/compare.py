@@ -31,6 +31,7 @@ Usage::
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
@@ -113,6 +114,25 @@ def optim_config(cfg: DictConfig, name: str) -> dict:
     return OmegaConf.to_container(OmegaConf.merge(cfg.optim, cfg.optim_overrides.get(name, None) or {}), resolve=True)
 
 
+#: what this process has loaded: the annotations, parsed once ({(dataset, annotations_root, split_root):
+#: release}), and the splits of one horizon per storage variant (the horizon its jobs are at)
+_RELEASES: dict = {}
+_SPLITS: dict = {"horizon": None, "variants": {}}
+
+
+def parsed_release(node):
+    """The annotations ``node`` (a ``data`` config) names, parsed on the first call of this process."""
+    from ddn_rl.data.curation import NON_CURATION_KEYS, CurationConfig
+    from ddn_rl.data.releases import load_release
+    from ddn_rl.utils.config import build_config
+
+    curation = build_config(CurationConfig, node, "data", ignore=NON_CURATION_KEYS)
+    key = (curation.dataset, curation.annotations_root, curation.split_root)
+    if key not in _RELEASES:
+        _RELEASES[key] = load_release(curation)
+    return _RELEASES[key]
+
+
 def make_datasets(cfg: DictConfig, horizon: int, data_overrides: Mapping | None = None) -> dict:
     """The train / val / test splits of one horizon (curated into the cache on first use).
 
@@ -124,7 +144,24 @@ def make_datasets(cfg: DictConfig, horizon: int, data_overrides: Mapping | None 
     node = OmegaConf.merge(cfg.data, data_overrides or {})
     root = node.get("cache_root", None)
     root = hydra.utils.to_absolute_path(root) if root else None
-    return make_splits(node, horizon, int(cfg.batch_size), cache_root=root, progress=bool(cfg.progress))
+    return make_splits(node, horizon, int(cfg.batch_size), cache_root=root, progress=bool(cfg.progress),
+                       release=parsed_release(node))
+
+
+def system_data(cfg: DictConfig, horizon: int, name: str | None = None) -> dict:
+    """The splits ``name`` trains on (its ``data_overrides`` storage variant, if any), loaded once per
+    process and horizon; ``name=None``: the plain splits."""
+    override = as_dict(cfg.data_overrides.get(name, None)) if name is not None else None
+    key = json.dumps(override or {}, sort_keys=True)
+    if _SPLITS["horizon"] is None:
+        from ddn_rl.utils.jobs import at_process_exit
+
+        at_process_exit(release_splits)
+    if _SPLITS["horizon"] != horizon:  # one horizon at a time: the jobs come in horizon order
+        _SPLITS.update(horizon=horizon, variants={})
+    if key not in _SPLITS["variants"]:
+        _SPLITS["variants"][key] = make_datasets(cfg, horizon, override or None)
+    return _SPLITS["variants"][key]
 
 
 def check_same_windows(reference: Mapping, other: Mapping, what: str) -> None:
@@ -149,10 +186,12 @@ def run_one(
     from ddn_rl.systems import build_system
     from ddn_rl.training import train_system
     from ddn_rl.training.checkpoint import load_checkpoint
+    from ddn_rl.training.seeding import seed_everything
     from ddn_rl.utils.recipe import make_device
 
     train, val, test = data["train"], data["val"], data["test"]
     device = make_device(cfg.device)
+    seed_everything(int(seed))  # the initial weights depend on the job's seed only, not on the jobs run before it
     system = build_system(name, train.obs_dim, train.num_actions, horizon, model_config(cfg, name, seed, snapshot)).to(device)
     plans = "planning" in tables and getattr(system, "supports_planning", True)
     if "planning" in tables and not plans:
@@ -199,6 +238,45 @@ def run_one(
     if not cfg.keep_checkpoints:
         shutil.rmtree(out_dir / "checkpoints", ignore_errors=True)
     return record
+
+
+def release_splits() -> None:
+    """Drop the splits :func:`system_data` keeps (at a worker's exit: their buffers' semaphores are freed)."""
+    import gc
+
+    _SPLITS.update(horizon=None, variants={})
+    gc.collect()
+
+
+def run_job(cfg: DictConfig, name: str, horizon: int, seed: int, run_dir: str, tables: list[str], snapshot: Mapping) -> dict:
+    """One ``(T, seed, system)`` job of :func:`run_comparison`, here or in a worker process (``workers``):
+    the splits from the cache (:func:`system_data`), then :func:`run_one` at ``num_threads``."""
+    import torch
+
+    if cfg.num_threads:
+        torch.set_num_threads(int(cfg.num_threads))
+    return run_one(cfg, name, horizon, seed, system_data(cfg, horizon, name), Path(run_dir), set(tables), snapshot)
+
+
+def job_config(cfg: DictConfig) -> DictConfig:
+    """``cfg`` resolved, with its paths made absolute: what a worker process needs (no hydra there)."""
+    plain = OmegaConf.to_container(cfg, resolve=True)
+    root = plain["data"].get("cache_root")
+    plain["data"]["cache_root"] = hydra.utils.to_absolute_path(root) if root else None
+    plain["reuse_runs"] = [hydra.utils.to_absolute_path(str(r)) for r in plain.get("reuse_runs") or []]
+    return OmegaConf.create(plain)
+
+
+def worker_count(cfg: DictConfig, jobs: int) -> int:
+    """``workers`` (null: the CPUs this process may use over ``num_threads``), at most one per job."""
+    from ddn_rl.utils.jobs import available_cpus
+
+    value = cfg.get("workers", 1)
+    if value is None:
+        value = max(1, available_cpus() // max(1, int(cfg.num_threads or 1)))
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"workers: must be an integer >= 1 or null (one per CPU), got {value!r}")
+    return max(1, min(value, jobs))
 
 
 def reusable_checkpoint(cfg: DictConfig, horizon: int, seed: int, name: str) -> Path | None:
@@ -366,12 +444,12 @@ def load_horizon(cfg: DictConfig, horizon: int, systems) -> tuple[dict, dict, di
     """The splits of one horizon, each system's storage variant of the same windows (``data_overrides``), and
     what was loaded."""
     t0 = time.perf_counter()
-    data = make_datasets(cfg, horizon)
+    data = system_data(cfg, horizon)
     variants = {}  # per-system storage variants of the same windows (e.g. UAAA's frames)
     for name in systems:
         override = as_dict(cfg.data_overrides.get(name, None))
         if override:
-            variants[name] = make_datasets(cfg, horizon, override)
+            variants[name] = system_data(cfg, horizon, name)
             check_same_windows(data, variants[name], f"data_overrides.{name}")
     info = {**describe_data(data), "load_s": time.perf_counter() - t0,
             "variants": {n: str(v["train"].cache_path) for n, v in variants.items()}}
@@ -479,6 +557,7 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
     from ddn_rl.training.logging import close_logger, log_scalars, make_logger
     from ddn_rl.utils.config import build_config
     from ddn_rl.utils.io import atomic_write_text
+    from ddn_rl.utils.jobs import run_jobs
     from ddn_rl.utils.recipe import make_device
 
     run_dir = Path(run_dir)
@@ -494,17 +573,22 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
     data_info: dict[int, dict] = {}
     t_start = time.perf_counter()
     try:
-        for horizon in horizons:  # every system, every seed, on the same windows
-            data, variants, data_info[horizon] = load_horizon(cfg, horizon, systems)
-            for seed in seeds:
-                for name in systems:
-                    tables = {t for t, names in (("planning", planning), ("walkthrough", walkthrough)) if name in names}
-                    rec = run_one(cfg, name, horizon, seed, variants.get(name, data), run_dir, tables, snapshot)
-                    split_per_window(rec, per_window)
-                    records.append(rec)
-                    summary = {f"T{horizon}/{t}/{name}/{k}": v for t in ("planning", "walkthrough") if t in rec for k, v in rec[t]["metrics"].items()}
-                    log_scalars(logger, summary, step=len(records))
-                    print_run(rec, horizon, seed, name)
+        for horizon in horizons:  # curated (once, here) and checked before any job starts
+            data_info[horizon] = load_horizon(cfg, horizon, systems)[2]
+        # every (T, seed, system) job, on the same windows; gathered in this order whatever ran them
+        jobs = [(horizon, seed, name) for horizon in horizons for seed in seeds for name in systems]
+        shared = job_config(cfg)
+        args = [(shared, name, horizon, seed, str(run_dir),
+                 sorted(t for t, names in (("planning", planning), ("walkthrough", walkthrough)) if name in names), snapshot)
+                for horizon, seed, name in jobs]
+        workers = worker_count(cfg, len(jobs))
+        labels = [f"T={horizon} seed={seed} {name}" for horizon, seed, name in jobs]
+        for (horizon, seed, name), rec in zip(jobs, run_jobs(run_job, args, workers=workers, labels=labels)):
+            split_per_window(rec, per_window)
+            records.append(rec)
+            summary = {f"T{horizon}/{t}/{name}/{k}": v for t in ("planning", "walkthrough") if t in rec for k, v in rec[t]["metrics"].items()}
+            log_scalars(logger, summary, step=len(records))
+            print_run(rec, horizon, seed, name)
         confidence = float(cfg.confidence)
         tables, md = make_tables(cfg, records, per_window, planning, walkthrough)
         elapsed = time.perf_counter() - t_start
@@ -526,7 +610,7 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
             "horizons": horizons,
             "confidence": confidence,
             "elapsed_s": elapsed,
-            "machine": {"platform": platform.platform(), "processor": cpu_model(), "torch_threads": torch.get_num_threads(),
+            "machine": {"platform": platform.platform(), "processor": cpu_model(), "torch_threads": torch.get_num_threads(), "workers": workers,
                         "cpu_count": os.cpu_count(), "torch": torch.__version__},
         }
         write_results(run_dir / "results.json", results)

@@ -98,6 +98,16 @@ class WindowSampler(SamplerWithoutReplacement):
         rows = (self.window_starts[windows].unsqueeze(-1) + self._offsets).reshape(-1)
         return rows, info
 
+    def restart(self) -> None:
+        """Forget the current epoch: the next call draws epoch 0's permutation afresh (from ``seed``, or from
+        the generator set then). The last batch of an epoch already draws the next epoch's permutation, so
+        without this a dataset reused by a second training run would start it with a permutation drawn
+        from the first run's generator."""
+        self._sample_list = None
+        self.len_storage = 0
+        self.epoch = 0
+        self._ran_out = False
+
     def state_dict(self) -> dict[str, Any]:
         state = super().state_dict()
         state["epoch"] = self.epoch

@@ -230,6 +230,9 @@ class TrainingRun:
         """This rank's sampling stream; with ``resume``, everything the checkpoint holds restored."""
         self.optimizer, self.scheduler = optimizer, scheduler
         self.generator = sampling_generator(self.seed, ddist.current_context().rank)
+        sampler = getattr(self.train_data, "sampler", None)
+        if hasattr(sampler, "restart"):  # a dataset reused from an earlier run: start at epoch 0 of this run's stream
+            sampler.restart()
         if hasattr(self.train_data, "set_rng"):
             self.train_data.set_rng(self.generator)
         if self.resume is not None:
