@@ -193,11 +193,8 @@ def run_one(
     device = make_device(cfg.device)
     seed_everything(int(seed))  # the initial weights depend on the job's seed only, not on the jobs run before it
     system = build_system(name, train.obs_dim, train.num_actions, horizon, model_config(cfg, name, seed, snapshot)).to(device)
-    plans = "planning" in tables and getattr(system, "supports_planning", True)
-    if "planning" in tables and not plans:
-        raise ValueError(f"planning_systems: {name!r} does not plan action sequences (walkthrough only)")
-    if "walkthrough" in tables and not system.supports_walkthrough:
-        raise ValueError(f"walkthrough_systems: {name!r} does not order walkthrough clips")
+    check_tables(system, name, tables)
+    plans = "planning" in tables
     out_dir = run_dir / "runs" / f"T{horizon}" / f"seed{seed}" / name
     optim = optim_config(cfg, name)
     t0 = time.perf_counter()
@@ -246,6 +243,14 @@ def release_splits() -> None:
 
     _SPLITS.update(horizon=None, variants={})
     gc.collect()
+
+
+def check_tables(system, name: str, tables) -> None:
+    """Refuse a system listed for a table it cannot fill."""
+    if "planning" in tables and not getattr(system, "supports_planning", True):
+        raise ValueError(f"planning_systems: {name!r} does not plan action sequences (walkthrough only)")
+    if "walkthrough" in tables and not system.supports_walkthrough:
+        raise ValueError(f"walkthrough_systems: {name!r} does not order walkthrough clips")
 
 
 def run_job(cfg: DictConfig, name: str, horizon: int, seed: int, run_dir: str, tables: list[str], snapshot: Mapping) -> dict:
@@ -573,8 +578,14 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
     data_info: dict[int, dict] = {}
     t_start = time.perf_counter()
     try:
+        from ddn_rl.systems import build_system
+
         for horizon in horizons:  # curated (once, here) and checked before any job starts
             data_info[horizon] = load_horizon(cfg, horizon, systems)[2]
+        info = data_info[horizons[0]]
+        for name in systems:  # every system can fill its tables (refused now, not after the jobs before it)
+            check_tables(build_system(name, info["obs_dim"], info["num_actions"], horizons[0], model_config(cfg, name, 0, snapshot)),
+                         name, {t for t, names in (("planning", planning), ("walkthrough", walkthrough)) if name in names})
         # every (T, seed, system) job, on the same windows; gathered in this order whatever ran them
         jobs = [(horizon, seed, name) for horizon in horizons for seed in seeds for name in systems]
         shared = job_config(cfg)

@@ -75,6 +75,37 @@ def test_default_sampler_visits_every_window_once_per_epoch(setup):
     assert not torch.equal(epochs[0], epochs[1])  # reshuffled each epoch
 
 
+def test_restart_forgets_the_permutation_drawn_from_the_previous_generator(setup):
+    """The last batch of an epoch draws the next permutation; restart() makes a reused dataset start afresh."""
+    config, cache = setup
+
+    def first_epoch(ds, seed):
+        ds.set_rng(torch.Generator().manual_seed(seed))
+        return torch.cat([ds.sample()["window"][:, 0] for _ in range(-(-ds.num_windows // 5))])
+
+    fresh = CrossTaskPlanning("train", horizon=T, config=config, root=cache, batch_size=5)
+    reused = CrossTaskPlanning("train", horizon=T, config=config, root=cache, batch_size=5)
+    first_epoch(reused, 1)  # an earlier run, ended at an epoch boundary: epoch 2's order already drawn from seed 1
+    stale = first_epoch(reused, 2)
+    reused.sampler.restart()
+    assert torch.equal(first_epoch(reused, 2), first_epoch(fresh, 2)) and not torch.equal(stale, first_epoch(fresh, 2))
+
+
+def test_a_release_is_parsed_once_for_every_split_and_must_match_the_dataset(setup, monkeypatch):
+    import ddn_rl.data.releases as releases
+    from ddn_rl.pipeline import make_splits
+
+    config, cache = setup
+    release, calls = releases.load_release(config), []
+    monkeypatch.setattr(releases, "load_release", lambda c: calls.append(c) or release)
+    splits = make_splits({"annotations_root": config.annotations_root, "split": "random", "vocabulary": 133, "val_fraction": 0.2},
+                         T, 5, cache_root=cache)
+    assert len(calls) == 1 and set(splits) == {"train", "val", "test"}
+    assert splits["train"].cache_path == CrossTaskPlanning("train", horizon=T, config=config, root=cache).cache_path
+    with pytest.raises(ConfigError, match="release: holds 'crosstask' annotations, but data.dataset is 'coin'"):
+        CrossTaskPlanning("train", horizon=T, config=config.replace(dataset="coin", vocabulary=778), root=cache, release=release)
+
+
 def test_iter_windows_is_exhaustive_ordered_and_shardable(train):
     order = torch.cat([b["window"][:, 0] for b in train.iter_windows(batch_size=4)])
     assert order.tolist() == list(range(train.num_windows))

@@ -95,6 +95,23 @@ def test_smoke_results_json_has_every_run_and_number(smoke_run):
     assert not list(run_dir.glob("runs/**/checkpoints/*.pt"))  # keep_checkpoints=false
 
 
+@pytest.mark.slow  # recipe subprocess runs
+def test_workers_give_the_same_tables_as_one_process(smoke_run, cache_root, tmp_path):
+    """The smoke run (workers=2, the default) against workers=1: the same tables and per-run numbers."""
+    run_dir, _ = smoke_run
+    one = tmp_path / "one"
+    cmd = [sys.executable, str(RECIPE), "compare=smoke", f"data.cache_root={cache_root}", f"hydra.run.dir={one}", "logger=none", "workers=1"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    parallel, sequential = (json.loads((d / "results.json").read_text()) for d in (run_dir, one))
+    assert parallel["machine"]["workers"] == 2 and sequential["machine"]["workers"] == 1
+    assert parallel["tables"] == sequential["tables"] and parallel["markdown"] == sequential["markdown"]
+    timing = ("train_s", "eval_s")
+    assert [{k: v for k, v in r.items() if k not in timing} for r in parallel["runs"]] == \
+           [{k: v for k, v in r.items() if k not in timing} for r in sequential["runs"]]
+    assert "leaked" not in proc.stderr
+
+
 @pytest.fixture(scope="module")
 def recipe():
     spec = importlib.util.spec_from_file_location("compare_recipe", RECIPE)
@@ -128,6 +145,11 @@ def test_a_system_in_the_wrong_table_is_refused(recipe, cache_root, tmp_path):
         recipe.run_comparison(cfg, tmp_path / "bad2")
     with pytest.raises(FileNotFoundError, match="no_such_system"):
         recipe.model_config(cfg, "no_such_system", 0)
+    for bad in ("0", "two"):
+        with pytest.raises(ValueError, match="workers: must be an integer >= 1 or null"):
+            recipe.worker_count(compose("compare=smoke", f"workers={bad}"), 12)
+    assert recipe.worker_count(compose("compare=smoke", "workers=8"), 3) == 3  # never more than the jobs
+    assert recipe.worker_count(compose("compare=smoke", "workers=null"), 100) >= 1
 
 
 @pytest.mark.slow  # recipe subprocess runs

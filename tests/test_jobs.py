@@ -1,0 +1,58 @@
+"""ddn_rl.utils.jobs.run_jobs: results in the jobs' order from worker processes, failures named by job."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import pytest
+
+from ddn_rl.utils.jobs import JobError, available_cpus, run_jobs
+
+
+def slow_square(x: int, delay: float) -> tuple[int, int]:
+    time.sleep(delay)
+    return x * x, os.getpid()
+
+
+def fail_on(x: int) -> int:
+    if x == 2:
+        raise ValueError(f"bad input {x}")
+    return x
+
+
+def die(x: int) -> int:
+    if x == 1:
+        time.sleep(0.5)  # the first job is done by then
+        os._exit(3)  # a worker killed mid-job
+    return x
+
+
+def test_results_come_in_job_order_from_several_processes():
+    # the first job is the slowest: later results are ready first but are handed back after it
+    jobs = [(3, 0.6), (4, 0.0), (5, 0.0), (6, 0.0)]
+    out = list(run_jobs(slow_square, jobs, workers=2, labels=[str(j[0]) for j in jobs]))
+    assert [value for value, _ in out] == [9, 16, 25, 36]
+    assert len({pid for _, pid in out}) == 2 and os.getpid() not in {pid for _, pid in out}
+    here = list(run_jobs(slow_square, jobs, workers=1, labels=[str(j[0]) for j in jobs]))
+    assert [v for v, _ in here] == [9, 16, 25, 36] and {pid for _, pid in here} == {os.getpid()}
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_failing_job_is_named(workers):
+    with pytest.raises(JobError, match=r"job T=3 seed=2 ddn failed: ValueError: bad input 2") as info:
+        list(run_jobs(fail_on, [(0,), (1,), (2,), (3,)], workers=workers, labels=[f"T=3 seed={i} ddn" for i in range(4)]))
+    assert isinstance(info.value.__cause__, ValueError) and info.value.label == "T=3 seed=2 ddn"
+
+
+def test_a_dead_worker_is_reported_with_the_job():
+    with pytest.raises(JobError, match=r"job second failed: its worker process died"):
+        list(run_jobs(die, [(0,), (1,), (2,)], workers=2, labels=["first", "second", "third"]))
+
+
+def test_bad_arguments_are_refused():
+    with pytest.raises(ValueError, match="2 labels for 1 jobs"):
+        list(run_jobs(fail_on, [(0,)], workers=2, labels=["a", "b"]))
+    with pytest.raises(ValueError, match="module-level function"):
+        list(run_jobs(lambda x: x, [(0,), (1,)], workers=2, labels=["a", "b"]))
+    assert available_cpus() >= 1
