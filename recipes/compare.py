@@ -20,6 +20,11 @@ the protocol, the interval method and the metric variants), ``results.json`` (ev
 with bootstrap intervals over test videos, and aggregated; the same self-description) and a W&B run
 (offline by default) with the tables and the aggregated numbers.
 
+The jobs (one per horizon, seed and system) run in ``workers`` processes at ``num_threads`` each
+(default 2; 1 = one after another in this process): each is seeded on its own and the results are
+gathered in the sequential order, so the tables do not depend on ``workers``; the data of every horizon
+is curated (and checked) here first and the workers read it from the cache.
+
 Usage::
 
     python recipes/compare.py                    # the full comparison (3 seeds, T = 3 and 4)
