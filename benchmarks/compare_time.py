@@ -9,7 +9,8 @@ the machine's load falls on both), each in a fresh subprocess with ``PYTHONPATH`
 timed). Recorded per run: wall clock, the 1-min load average before and after, the run's own
 ``elapsed_s``, every job's ``train_s`` / ``eval_s`` (summed per system), and whether its tables equal
 those of the first run of the same checkout and those of the other checkout. Medians over the rounds.
-Results go to ``benchmarks/results/compare_time.json`` (written atomically).
+Results go to ``benchmarks/results/compare_time.json`` (written atomically after every run; ``complete``
+is false until the last round has run, so a stopped benchmark keeps the runs it made).
 """
 
 from __future__ import annotations
@@ -66,7 +67,8 @@ def main() -> None:
     overrides = [f"compare={args.preset}", *args.override]
     tmp = Path(tempfile.mkdtemp(prefix="compare_time_"))
     # warm the cache: every horizon's splits and UAAA's storage variant curated before anything is timed
-    run(REPO, [*overrides, "seeds=[0]", "planning_systems=[random,uaaa]", "walkthrough_systems=[]", "optim.epochs=1"], tmp / "warm")
+    warm = {"seeds": "[0]", "planning_systems": "[random,uaaa]", "walkthrough_systems": "[]", "optim.epochs": "1"}
+    run(REPO, [o for o in overrides if o.split("=", 1)[0] not in warm] + [f"{k}={v}" for k, v in warm.items()], tmp / "warm")
     runs: dict[str, list[dict]] = {"before": [], "after": []}
     for i in range(args.rounds):
         for name in (("before", "after") if i % 2 == 0 else ("after", "before")):
@@ -74,32 +76,37 @@ def main() -> None:
             record["round"] = i
             print(f"round {i} {name}: {record['wall_s']:.1f} s (load {record['load_before']:.2f} -> {record['load_after']:.2f})", flush=True)
             runs[name].append(record)
-    same_within = {n: all(r["tables"] == rs[0]["tables"] for r in rs) for n, rs in runs.items()}
-    same_across = runs["before"][0]["tables"] == runs["after"][0]["tables"]
-    for rs in runs.values():
-        for r in rs:
-            r.pop("tables")
-    med = {n: statistics.median(r["wall_s"] for r in rs) for n, rs in runs.items()}
+            write(args, checkouts, runs, complete=i == args.rounds - 1 and all(len(rs) == args.rounds for rs in runs.values()))
+
+
+def write(args, checkouts: dict, runs: dict, complete: bool) -> None:
+    """The results so far (``complete`` false until every round has run: a stopped benchmark keeps its runs)."""
+    done = {n: rs for n, rs in runs.items() if rs}
+    same_within = {n: all(r["tables"] == rs[0]["tables"] for r in rs) for n, rs in done.items()}
+    same_across = runs["before"][0]["tables"] == runs["after"][0]["tables"] if len(done) == 2 else None
+    med = {n: statistics.median(r["wall_s"] for r in rs) for n, rs in done.items()}
     out = {
         "what": f"recipes/compare.py compare={args.preset} {' '.join(args.override)} logger=none, wall clock, "
                 "this checkout (after) against --before, interleaved rounds, data cache warm",
         "before": {"checkout": str(checkouts["before"]), "commit": _commit(checkouts["before"])},
         "after": {"checkout": str(REPO), "commit": _commit(REPO)},
         "rounds": args.rounds,
+        "complete": complete,
         "median_wall_s": med,
-        "speedup_median": med["before"] / med["after"],
-        "median_job_s_total": {n: statistics.median(r["job_s_total"] for r in rs) for n, rs in runs.items()},
+        "speedup_median": med["before"] / med["after"] if len(med) == 2 else None,
+        "median_job_s_total": {n: statistics.median(r["job_s_total"] for r in rs) for n, rs in done.items()},
         "tables_identical_within_checkout": same_within,
         "tables_identical_before_vs_after": same_across,
-        "runs": runs,
+        "runs": {n: [{k: v for k, v in r.items() if k != "tables"} for r in rs] for n, rs in runs.items()},
         "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "python": sys.version.split()[0]},
     }
     sys.path.insert(0, str(REPO))
     from ddn_rl.utils.io import atomic_write_json
 
     atomic_write_json(args.out, out)
-    print(json.dumps({k: out[k] for k in ("median_wall_s", "speedup_median", "tables_identical_within_checkout",
-                                          "tables_identical_before_vs_after")}, indent=1))
+    if complete:
+        print(json.dumps({k: out[k] for k in ("median_wall_s", "speedup_median", "tables_identical_within_checkout",
+                                              "tables_identical_before_vs_after")}, indent=1))
 
 
 def _commit(path: Path) -> str:

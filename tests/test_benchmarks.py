@@ -73,3 +73,14 @@ def test_action_contrast_blocks_benchmark_smoke(tmp_path):
     result = json.loads(out.read_text())
     check = result["loss_action_contrast_check"]
     assert check["blocks"] == pytest.approx(check["one_pass"], rel=1e-5) and result["ratio_one_pass_over_blocks"] > 0
+
+
+def test_compare_time_benchmark_smoke(tmp_path):
+    """This checkout against itself on the smoke preset (two systems): both runs recorded, the same tables."""
+    out = tmp_path / "compare_time.json"
+    run("compare_time.py", "--before", str(ROOT), "--preset", "smoke", "--rounds", "1", "--out", str(out),
+        "--override", "planning_systems=[random,retrieval]", "--override", "walkthrough_systems=[]", tmp_path=tmp_path)
+    result = json.loads(out.read_text())
+    assert result["complete"] and set(result["median_wall_s"]) == {"before", "after"}
+    assert result["tables_identical_before_vs_after"] is True
+    assert {"retrieval", "random"} == set(result["runs"]["after"][0]["per_system_s"])
