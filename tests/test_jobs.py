@@ -56,3 +56,37 @@ def test_bad_arguments_are_refused():
     with pytest.raises(ValueError, match="module-level function"):
         list(run_jobs(lambda x: x, [(0,), (1,)], workers=2, labels=["a", "b"]))
     assert available_cpus() >= 1
+
+
+def test_workers_end_when_the_parent_is_killed(tmp_path):
+    """SIGKILL the process running run_jobs: its workers do not go on computing."""
+    import signal
+    import subprocess
+    import sys
+
+    pids = tmp_path / "pids"
+    script = f"""
+import os, time
+from ddn_rl.utils.jobs import run_jobs
+def work(i):
+    with open({str(pids)!r}, "a") as f:
+        f.write(f"{{os.getpid()}}\\n")
+    time.sleep(60)
+if __name__ == "__main__":
+    list(run_jobs(work, [(0,), (1,)], workers=2, labels=["a", "b"]))
+"""
+    (tmp_path / "parent.py").write_text(script)
+    proc = subprocess.Popen([sys.executable, str(tmp_path / "parent.py")], cwd=tmp_path, env={**os.environ})
+    deadline = time.time() + 30
+    while time.time() < deadline and (not pids.exists() or len(pids.read_text().split()) < 2):
+        time.sleep(0.1)
+    assert pids.exists(), "the workers did not start"
+    workers = [int(p) for p in pids.read_text().split()]
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    deadline = time.time() + 10
+    alive = workers
+    while alive and time.time() < deadline:
+        time.sleep(0.1)
+        alive = [p for p in alive if os.path.exists(f"/proc/{p}") and "Z" not in open(f"/proc/{p}/stat").read().split()[2]]
+    assert not alive

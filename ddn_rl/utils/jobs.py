@@ -5,7 +5,8 @@ another; otherwise in a pool of ``workers`` fresh (``spawn``) processes, several
 yields the results in the jobs' order (a result waits until every earlier one has been yielded), so a
 caller that gathers them builds exactly what the sequential loop builds. A job that raises stops the
 run: the jobs not yet started are cancelled and a :class:`JobError` naming the job (its label) is raised
-from the original exception; a worker that dies (killed, out of memory) is reported the same way.
+from the original exception; a worker that dies (killed, out of memory) is reported the same way. On
+Linux the workers end with the process that started them, however it ends.
 
 ``fn`` must be a module-level function. One defined in a script (``__main__``) or in a module loaded
 from a file path (not importable by its name) is found again in the workers by its file.
@@ -84,6 +85,21 @@ class _FileFunction:
         return getattr(module, self.name)
 
 
+def _die_with_parent() -> None:
+    """A worker's initializer: on Linux, end this worker when the process that started it dies (a run
+    killed with SIGTERM or SIGKILL would otherwise leave its workers computing their jobs)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+        if os.getppid() == 1:  # the parent died before the request took effect
+            os._exit(1)
+
+
 def _call(ref: _FileFunction, args: tuple) -> Any:
     return ref.resolve()(*args)
 
@@ -116,7 +132,7 @@ def run_jobs(fn: Callable, jobs: Sequence[tuple], *, workers: int, labels: Seque
     from concurrent.futures.process import BrokenProcessPool
 
     ref = _FileFunction(fn)
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"), initializer=_die_with_parent)
     done = 0
     try:
         futures = [pool.submit(_call, ref, job) for job in jobs]
