@@ -1,6 +1,7 @@
 # @package _global_
-# A quick comparison (< 5 min on 2 CPU cores, curation of the subset included): a fifth of the videos,
-# 3 epochs, still 3 seeds and both horizons, so both tables come with intervals.
+# A quick comparison (a pipeline check, not findings): a fifth of the videos, 3 epochs, still 3 seeds and both
+# horizons, so both tables come with intervals. The diffusion planner is narrowed here (hidden 32, 4 samples a
+# query): at its full width it was 75 % of this preset's job time (benchmarks/results/compare_time.json).
 seeds: [0, 1, 2]
 horizons: [3, 4]
 optim:
@@ -9,3 +10,5 @@ optim:
 data:
   video_fraction: 0.2
   min_videos_per_task: 15   # NIV (~30 videos a task) keeps half; every CrossTask task has >= 86, so 0.2 rules there
+model_overrides:
+  diffusion: {hidden_dim: 32, num_samples: 4}
