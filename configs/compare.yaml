@@ -1,6 +1,6 @@
 # Compare every system of the paper on the same data and seeds (recipes/compare.py):
 # Table 1 (procedure planning: SR, mAcc, mIoU) and Table 2 (walkthrough: Hamming, pairwise accuracy).
-# Presets (configs/compare/): full (default), quick (< 5 min on 2 CPU cores), smoke (seconds; tests).
+# Presets (configs/compare/): full (default), quick (4.4 min measured on 2 shared CPU cores), smoke (seconds; tests).
 defaults:
   - data: default        # curation options (configs/data/default.yaml) + data.cache_root
   - optim: default       # Adam, ReduceLROnPlateau, model selection (configs/optim/default.yaml)
