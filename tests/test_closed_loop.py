@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from ddn_rl.envs.replay import ReplayInputError, WindowReplayEnv
-from ddn_rl.evaluation.closed_loop import ClosedLoopOutcome, collect_closed_loop, evaluate_closed_loop
+from ddn_rl.evaluation.closed_loop import ClosedLoopOutcome, collect_closed_loop, evaluate_closed_loop, recurrent_state_primer_for
 from ddn_rl.evaluation.evaluate import PlanningOutcome, collect_plans
 from ddn_rl.planners.replanning import ReplanningPolicy
 from ddn_rl.systems import build_system
@@ -122,7 +125,15 @@ def test_env_rollout_with_a_system_as_policy(name):
     data = _data(5)
     system = build_system(name, 6, 5, 3, SMALL_DDN if name.startswith("ddn") else {})
     env = WindowReplayEnv(_windows(data), num_actions=5)
-    rollout = env.rollout(3, policy=ReplanningPolicy(system))
+    primer = recurrent_state_primer_for(system)
+    assert (primer is None) == (name == "random")
+    if primer is not None:
+        with pytest.warns(UserWarning, match="did not pass P's state on"):  # a bare env drops it
+            env.rollout(3, policy=ReplanningPolicy(system))
+        env = TransformedEnv(env, primer)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        rollout = env.rollout(3, policy=ReplanningPolicy(system))
     assert rollout.shape == (5, 3) and rollout["action"].dtype == torch.int64
     assert bool(((rollout["action"] >= 0) & (rollout["action"] < 5)).all())
     assert (rollout["replanned"][:, 2, 1:] == -1).all() and (rollout["replanned"][:, 0] >= 0).all()

@@ -16,7 +16,9 @@ of the video and the assistant sees the world again.
 
 A planner that replans from each new observation over the steps left (``horizon − step_count``) is
 receding-horizon control (MPC) on real data; :class:`~ddn_rl.planners.replanning.ReplanningPolicy` makes
-one out of any planning system, so ``env.rollout(T, policy=ReplanningPolicy(system))`` evaluates it.
+one out of any planning system, so ``env.rollout(T, policy=ReplanningPolicy(system))`` evaluates it (for
+a system with P, on ``TransformedEnv(env, recurrent_state_primer_for(system))``, which carries P's state
+from step to step: :mod:`ddn_rl.evaluation.closed_loop`).
 The episode's return is the number of steps it got right; it got the whole sequence right when the
 return is ``T``. Nothing is random: a reset always replays the same windows.
 

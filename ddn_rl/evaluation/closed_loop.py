@@ -45,7 +45,7 @@ from ddn_rl.evaluation.evaluate import PlanningOutcome, _evaluating, interval_gr
 from ddn_rl.metrics.bootstrap import bootstrap_interval
 from ddn_rl.planners.replanning import ReplanningPolicy
 
-__all__ = ["ClosedLoopOutcome", "collect_closed_loop", "evaluate_closed_loop"]
+__all__ = ["ClosedLoopOutcome", "collect_closed_loop", "evaluate_closed_loop", "recurrent_state_primer_for"]
 
 
 @dataclass

@@ -13,7 +13,10 @@ first action to ``action``. With ``recurrent_state="carry"`` (the default) a sys
 state after their first step (``plan_recurrent_state``: DDN and DDN w/o T) gets it back at the next step
 as ``recurrent_state``, written to ``("next", "recurrent_state")`` so that ``env.rollout`` carries it: P
 then runs along the true steps as it did in training (its state after step ``k`` has read ``o_k`` and
-``a_{k-1}``); ``"reset"`` plans every step from P's initial state. Episodes whose steps left differ are planned in one call per distinct value;
+``a_{k-1}``); ``"reset"`` plans every step from P's initial state. The env must carry the entry from step to
+step: wrap it with the primer :func:`ddn_rl.evaluation.closed_loop.recurrent_state_primer_for` gives
+(``TransformedEnv(env, primer)``; :func:`~ddn_rl.evaluation.closed_loop.collect_closed_loop` does); an env
+that drops it (after the first step the input has no ``recurrent_state``) gets a warning, once. Episodes whose steps left differ are planned in one call per distinct value;
 an episode with no step left gets action 0 (a rollout stops before it asks). The plans themselves are
 written to ``replanned`` ``[B, T]`` (the steps left, then ``-1``), for inspection.
 
@@ -33,6 +36,8 @@ Examples:
 """
 
 from __future__ import annotations
+
+import warnings
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -63,6 +68,7 @@ class ReplanningPolicy(TensorDictModuleBase):
             raise ValueError(f"recurrent_state: expected one of {RECURRENT_STATE}, got {recurrent_state!r}")
         self.__dict__["system"] = system  # not a submodule: the policy owns no parameters
         self.action_key, self.plan_key, self.recurrent_state = action_key, plan_key, recurrent_state
+        self._warned = False
         self.in_keys = ["observation", "goal_observation", "step_count", "horizon"]
         self.out_keys = [action_key] + ([plan_key] if plan_key else [])
 
@@ -94,6 +100,12 @@ class ReplanningPolicy(TensorDictModuleBase):
             result = self.system.plan(TensorDict(query, batch_size=[len(rows)], device=tensordict.device))
             plan = result["plan"].to(device)
             if carry and "plan_recurrent_state" in result.keys():
+                if "recurrent_state" not in tensordict.keys() and bool((steps[rows] > 0).any()) and not self._warned:
+                    self._warned = True
+                    warnings.warn("ReplanningPolicy(recurrent_state='carry'): the env did not pass P's state on (no "
+                                  "'recurrent_state' after the first step), so every replan starts from P's initial state; "
+                                  "wrap the env with TransformedEnv(env, recurrent_state_primer_for(system)) "
+                                  "(ddn_rl.evaluation.closed_loop) or use recurrent_state='reset'", stacklevel=2)
                 state = result["plan_recurrent_state"].to(device)
                 if next_state is None:
                     next_state = torch.zeros(b, *state.shape[1:], dtype=state.dtype, device=device)
