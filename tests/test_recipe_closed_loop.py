@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from recipe_modules import compose_recipe, loaded_recipe
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "closed_loop.py"
@@ -48,23 +48,13 @@ def test_smoke_closed_loop_writes_the_table_and_every_number(tmp_path):
 
 
 def compose(*overrides: str):
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_dir
-
-    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
-        return hydra_compose(config_name="closed_loop", overrides=list(overrides))
+    return compose_recipe("closed_loop", *overrides)
 
 
 @pytest.fixture(scope="module")
 def recipe():
-    sys.path.insert(0, str(RECIPE.parent))  # the recipe imports its neighbours (compare.py, _cli.py)
-    try:
-        spec = importlib.util.spec_from_file_location("closed_loop_recipe", RECIPE)
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
+    with loaded_recipe("closed_loop") as module:
         yield module
-    finally:
-        sys.path.remove(str(RECIPE.parent))
 
 
 def test_presets_compose_and_bad_options_name_the_key(recipe):

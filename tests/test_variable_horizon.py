@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import subprocess
@@ -11,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from recipe_modules import compose_recipe, loaded_recipe
 import torch
 from tensordict import TensorDict
 
@@ -220,23 +220,13 @@ def test_known_rule_is_each_windows_true_length_and_lengths_outside_are_refused(
 
 # the recipe -------------------------------------------------------------------------------------
 def compose(*overrides: str):
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_dir
-
-    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
-        return hydra_compose(config_name="variable_horizon", overrides=list(overrides))
+    return compose_recipe("variable_horizon", *overrides)
 
 
 @pytest.fixture(scope="module")
 def recipe():
-    sys.path.insert(0, str(RECIPE.parent))  # the recipe imports its neighbours (compare.py, _cli.py)
-    try:
-        spec = importlib.util.spec_from_file_location("variable_horizon_recipe", RECIPE)
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
+    with loaded_recipe("variable_horizon") as module:
         yield module
-    finally:
-        sys.path.remove(str(RECIPE.parent))
 
 
 def test_presets_compose_and_bad_options_name_the_key(recipe):

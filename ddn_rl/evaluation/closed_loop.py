@@ -79,13 +79,13 @@ def collect_closed_loop(system, dataset, batch_size: int = 1024, device=None, re
     """
     policy = ReplanningPolicy(system, recurrent_state=recurrent_state)
     primer = recurrent_state_primer_for(system) if recurrent_state == "carry" else None
+    if primer is not None:
+        from torchrl.envs import TransformedEnv
     gts, actions, videos, windows = [], [], [], []
     with _evaluating(system):
         for batch in dataset.iter_windows(batch_size):
             env = WindowReplayEnv(batch if device is None else batch.to(device), int(dataset.num_actions))
             if primer is not None:
-                from torchrl.envs import TransformedEnv
-
                 env = TransformedEnv(env, primer.clone())
             rollout = env.rollout(env.horizon, policy=policy, break_when_any_done=False)
             if rollout.shape != batch.shape:
