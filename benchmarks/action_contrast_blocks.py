@@ -1,10 +1,17 @@
-"""The default DDN training step with the action contrast computed in cache-sized blocks vs in one pass.
+"""The default DDN training step with three computations of the action contrast, in one process.
 
 ``DDNLoss``'s action contrast scores every action for every observed transition: ``[B·T, A, L]``
-predictions (256·3·105·128 floats = 41 MB at the default batch). In one pass each elementwise op is a
-memory-bound sweep over that tensor; in blocks of ``CONTRAST_BLOCK_ELEMENTS`` the intermediates stay
-in cache. Both give the same loss (checked here and in tests/test_loss.py). The two settings alternate,
-``--repeats`` blocks of ``--steps`` steps each, and the medians are reported (a busy machine slows both).
+predictions (256·3·105·128 floats = 41 MB at the default batch). Settings:
+
+- ``kernel``: the fused kernel with its written-out backward (``ddn_rl/modules/transition_scores.py``,
+  what the loss uses for T's usual form);
+- ``blocks``: the plain autograd computation in blocks of ``CONTRAST_BLOCK_ELEMENTS`` (intermediates stay
+  in cache; what the loss uses for any other T);
+- ``one_pass``: the plain computation in one pass (each elementwise op a memory-bound sweep).
+
+All give the same loss (checked here, and in tests/test_loss.py and tests/test_transition_scores.py).
+The settings alternate, ``--repeats`` blocks of ``--steps`` steps each, and the medians are reported
+(a busy machine slows all of them).
 
     python benchmarks/action_contrast_blocks.py     # writes benchmarks/results/action_contrast_blocks.json
     python benchmarks/action_contrast_blocks.py --batch-size 16 --steps 2 --repeats 2 --out /tmp/acb.json  # smoke
@@ -58,7 +65,13 @@ def main(argv=None) -> dict:
     batch = TensorDict({"observation": obs[:, :-1], ("next", "observation"): obs[:, 1:],
                         "goal_observation": obs[:, -1:].expand(b, t, d), "action": action,
                         "prev_action": torch.cat([torch.full((b, 1), a), action[:, :-1]], 1)}, [b, t])
-    settings = {"blocks": ddn_loss.CONTRAST_BLOCK_ELEMENTS, "one_pass": 1 << 62}
+    fused = ddn_loss.transition_scores
+    plain = lambda *args: None  # noqa: E731  (the loss then takes its plain computation)
+    settings = {"kernel": (fused, ddn_loss.CONTRAST_BLOCK_ELEMENTS), "blocks": (plain, ddn_loss.CONTRAST_BLOCK_ELEMENTS),
+                "one_pass": (plain, 1 << 62)}
+
+    def use(setting):
+        ddn_loss.transition_scores, ddn_loss.CONTRAST_BLOCK_ELEMENTS = setting
 
     def step():
         out = loss(batch)
@@ -69,26 +82,27 @@ def main(argv=None) -> dict:
         return out
 
     check = {}
-    for name, elements in settings.items():  # the same loss from the same parameters
-        ddn_loss.CONTRAST_BLOCK_ELEMENTS = elements
+    for name, setting in settings.items():  # the same loss from the same parameters
+        use(setting)
         with torch.no_grad():
             check[name] = float(loss(batch)["loss_action_contrast"])
     times = {name: [] for name in settings}
     for _ in range(args.repeats):
-        for name, elements in settings.items():
-            ddn_loss.CONTRAST_BLOCK_ELEMENTS = elements
+        for name, setting in settings.items():
+            use(setting)
             step()  # warm-up of this setting's allocations
             start = time.perf_counter()
             for _ in range(args.steps):
                 step()
             times[name].append((time.perf_counter() - start) / args.steps)
-    ddn_loss.CONTRAST_BLOCK_ELEMENTS = settings["blocks"]
+    use(settings["kernel"])
     median = {name: statistics.median(v) for name, v in times.items()}
     result = {
-        "what": "default model=ddn training step (DDNLoss + backward + Adam), action contrast in blocks vs one pass",
+        "what": "default model=ddn training step (DDNLoss + backward + Adam), action contrast by the fused kernel, in blocks, in one pass",
         "batch_size": b, "horizon": t, "obs_dim": d, "num_actions": a, "threads": args.threads,
-        "block_elements": settings["blocks"], "steps_per_block": args.steps, "repeats": args.repeats,
+        "block_elements": settings["blocks"][1], "steps_per_block": args.steps, "repeats": args.repeats,
         "median_step_s": median, "ratio_one_pass_over_blocks": median["one_pass"] / median["blocks"],
+        "ratio_blocks_over_kernel": median["blocks"] / median["kernel"],
         "loss_action_contrast_check": check, "all_step_s": times,
         "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(), "load_average_1min": os.getloadavg()[0],
@@ -97,7 +111,7 @@ def main(argv=None) -> dict:
     tmp = args.out.with_suffix(".tmp")
     tmp.write_text(json.dumps(result, indent=1) + "\n")
     os.replace(tmp, args.out)
-    print(json.dumps({k: result[k] for k in ("median_step_s", "ratio_one_pass_over_blocks", "loss_action_contrast_check")}, indent=1))
+    print(json.dumps({k: result[k] for k in ("median_step_s", "ratio_blocks_over_kernel", "ratio_one_pass_over_blocks", "loss_action_contrast_check")}, indent=1))
     return result
 
 

@@ -73,6 +73,7 @@ def test_action_contrast_blocks_benchmark_smoke(tmp_path):
     result = json.loads(out.read_text())
     check = result["loss_action_contrast_check"]
     assert check["blocks"] == pytest.approx(check["one_pass"], rel=1e-5) and result["ratio_one_pass_over_blocks"] > 0
+    assert check["kernel"] == pytest.approx(check["blocks"], rel=1e-5) and result["ratio_blocks_over_kernel"] > 0
 
 
 def test_compare_time_benchmark_smoke(tmp_path):

@@ -100,6 +100,7 @@ from tensordict.utils import NestedKey, unravel_key_list
 from torchrl.objectives.common import LossModule
 
 from ddn_rl.modules.ddn import DualDynamicsNetwork
+from ddn_rl.modules.transition_scores import transition_scores
 
 ACTION_INPUTS = ("soft", "hard", "teacher")
 STATE_INPUTS = ("observed_after", "predicted", "observed_start")
@@ -451,22 +452,30 @@ class DDNLoss(LossModule):
             target = torch.zeros_like(true)
         world_model = ddn.forward_dynamics
         table = world_model.action_table(ddn.action_embedding.all_actions()) if hasattr(world_model, "action_table") else None
-        targets = targets.reshape(b * horizon, 1, -1)
+        targets = targets.reshape(b * horizon, -1)
+        # T's usual form: the fused kernel with its written-out backward (same logits; ddn_rl/modules/transition_scores.py)
+        logits = None if table is None else transition_scores(world_model, table, states, candidates, targets)
+        if logits is None:
+            logits = self._plain_transition_scores(table, states, candidates, targets)
+        loss = F.cross_entropy(logits, target)
+        return loss, (logits.detach().argmax(-1) == target).float().mean()
+
+    def _plain_transition_scores(self, table, states: torch.Tensor, candidates: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+        """``-½ ‖T(x, g(a)) − y‖²`` ``[N, C]`` through T's own calls (any T), in blocks of states."""
+        ddn, world_model = self.ddn, self.ddn.forward_dynamics
         width = candidates.shape[1]
         # blocks of states whose [rows, C, L] intermediates stay in cache: ~2x faster than one pass on a CPU
         # (the elementwise passes over [N, C, L] are memory-bound), the same logits
         rows = max(1, CONTRAST_BLOCK_ELEMENTS // (width * states.shape[-1]))
         logits = []
         for lo in range(0, states.shape[0], rows):
-            state, cand = states[lo : lo + rows], candidates[lo : lo + rows]
+            state, cand, target = states[lo : lo + rows], candidates[lo : lo + rows], targets[lo : lo + rows, None]
             if table is not None:  # T's first layer split into its state and action halves: W_x x once per state
                 pred = world_model.successors(table, state, cand)  # [rows, C, L]
             else:  # any other T: one call per (state, action) pair
                 pred = world_model(state[:, None].expand(-1, width, -1), ddn.embed(cand)).mean
-            logits.append(-0.5 * (pred - targets[lo : lo + rows]).pow(2).sum(-1))
-        logits = torch.cat(logits)
-        loss = F.cross_entropy(logits, target)
-        return loss, (logits.detach().argmax(-1) == target).float().mean()
+            logits.append(-0.5 * (pred - target).pow(2).sum(-1))
+        return torch.cat(logits)
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
