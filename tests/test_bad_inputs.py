@@ -9,7 +9,6 @@ Values of the wrong type in ``optim.*`` and ``data.*`` are hydra's to refuse whi
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import re
@@ -19,6 +18,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from recipe_modules import compose_recipe, import_recipe
 
 from ddn_rl.data.annotations import AnnotationError, load_crosstask
 from ddn_rl.data.curation import CurationConfig
@@ -128,20 +128,12 @@ def test_optimiser_values_of_the_wrong_type_name_the_key(optim, key):
 
 # ---- the recipes ------------------------------------------------------------------------------------------
 def load_recipe(name: str):
-    sys.path.insert(0, str(ROOT / "recipes"))
-    spec = importlib.util.spec_from_file_location(f"{name}_recipe", ROOT / "recipes" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return import_recipe(name)
 
 
 def compose(config_name: str, *overrides: str):
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_dir
-
-    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
-        tiny = TINY if config_name == "train" else ["data.max_videos=40"]
-        return hydra_compose(config_name=config_name, overrides=[*tiny, "logger=none", *overrides])
+    tiny = TINY if config_name == "train" else ["data.max_videos=40"]
+    return compose_recipe(config_name, *tiny, "logger=none", *overrides)
 
 
 @pytest.fixture(scope="module")

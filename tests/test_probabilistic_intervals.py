@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from recipe_modules import import_recipe
 
 from ddn_rl.metrics.uncertainty import uncertainty_metrics
 from ddn_rl.metrics.uncertainty_bootstrap import RESAMPLED_UNCERTAINTY_KEYS, uncertainty_intervals, uncertainty_resamples
@@ -106,13 +107,7 @@ def test_evaluate_uncertainty_reports_intervals_over_videos():
 
 
 def _compare_recipe():
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[1] / "recipes" / "compare.py"
-    spec = importlib.util.spec_from_file_location("compare_recipe_for_table3", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return import_recipe("compare", "compare_recipe_for_table3")
 
 
 def test_compare_table3_interval_covers_seeds_and_videos():

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import shutil
@@ -12,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+from recipe_modules import compose_recipe, import_recipe
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_DATA = ["data.max_videos=40", "progress=false"]
@@ -174,9 +174,7 @@ def test_training_and_evaluation_are_linked_on_the_dashboard(trained, tmp_path):
 
 
 def test_evaluate_finds_the_newest_best_checkpoint_in_multirun_too(trained, tmp_path, monkeypatch):
-    spec = importlib.util.spec_from_file_location("evaluate_recipe", ROOT / "recipes" / "evaluate.py")
-    recipe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(recipe)
+    recipe = import_recipe("evaluate")
     _, _, train_dir = trained
     older = tmp_path / "outputs" / "train" / "ddn-T3" / "a"
     newer = tmp_path / "multirun" / "train" / "sweep" / "0"
@@ -193,9 +191,6 @@ def test_evaluate_finds_the_newest_best_checkpoint_in_multirun_too(trained, tmp_
 
 def test_the_documented_sweep_checkpoints_override_composes():
     # docs/evaluation.md and configs/sweep_horizon.yaml: 'checkpoints={ddn: {3: .../best.pt}}' (was "Key 'ddn' is not in struct")
-    from hydra import compose, initialize_config_dir
-
-    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
-        cfg = compose(config_name="sweep_horizon", overrides=["checkpoints={ddn: {3: outputs/train/ddn-T3/x/checkpoints/best.pt}}",
-                                                              "model_overrides={ddn: {latent_dim: 16}}"])
+    cfg = compose_recipe("sweep_horizon", "checkpoints={ddn: {3: outputs/train/ddn-T3/x/checkpoints/best.pt}}",
+                         "model_overrides={ddn: {latent_dim: 16}}")
     assert cfg.checkpoints.ddn[3] == "outputs/train/ddn-T3/x/checkpoints/best.pt" and cfg.model_overrides.ddn.latent_dim == 16

@@ -6,13 +6,13 @@ The smoke command of docs/training.md runs in a subprocess; the bad-input cases 
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from recipe_modules import compose_recipe, import_recipe
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "train.py"
@@ -54,18 +54,11 @@ def test_smoke_run_writes_results_and_checkpoints(smoke_run):
 
 @pytest.fixture(scope="module")
 def recipe():
-    spec = importlib.util.spec_from_file_location("train_recipe", RECIPE)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return import_recipe("train")
 
 
 def compose(*overrides: str):
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_dir
-
-    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
-        return hydra_compose(config_name="train", overrides=[*TINY, "logger=none", *overrides])
+    return compose_recipe("train", *TINY, "logger=none", *overrides)
 
 
 @pytest.mark.slow  # recipe subprocess runs

@@ -10,6 +10,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from recipe_modules import compose_recipe
 
 from ddn_rl.training.rundir import LOCK_FILE, OWNER_FILE, RunDirError, acquire_lock, claim_run_dir
 
@@ -109,10 +110,7 @@ def test_the_recipe_refuses_a_shared_directory_before_hydra_writes_into_it(tmp_p
 
 
 def test_the_default_run_directory_is_unique_per_start():
-    from hydra import compose, initialize_config_dir
-
-    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
-        cfg = compose(config_name="train", return_hydra_config=True)
+    cfg = compose_recipe("train", return_hydra_config=True)
     assert re.search(r"_\d\d-\d\d-\d\d-\d{6}$", cfg.hydra.run.dir), cfg.hydra.run.dir  # microseconds in the stamp
     assert cfg.hydra.callbacks.run_dir._target_ == "ddn_rl.training.rundir.RunDirCallback"
 
