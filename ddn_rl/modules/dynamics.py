@@ -92,15 +92,21 @@ class ScratchMemory:
 
     def __init__(self):
         self.buffers: dict[str, torch.Tensor] = {}
+        self._views: dict[tuple, torch.Tensor] = {}  # (name, shape) -> the view last handed out
 
     def buffer(self, name: str, shape: tuple, like: torch.Tensor) -> torch.Tensor:
         """A tensor of ``shape`` (contents undefined), reused by later calls with the same name."""
+        view = self._views.get((name, shape))
+        if view is not None and view.dtype == like.dtype and view.device == like.device:
+            return view  # the steps of a search ask for the same shapes: no new view op
         numel = math.prod(shape)
         buf = self.buffers.get(name)
         if buf is None or buf.numel() < numel or buf.device != like.device or buf.dtype != like.dtype:
             buf = torch.empty(numel, device=like.device, dtype=like.dtype)
             self.buffers[name] = buf
-        return buf[:numel].view(shape)
+            self._views = {key: v for key, v in self._views.items() if key[0] != name}  # views of the old buffer
+        view = self._views[(name, shape)] = buf[:numel].view(shape)
+        return view
 
 
 def _out(scratch: ScratchMemory | None, name: str, shape: tuple, like: torch.Tensor):
@@ -190,25 +196,38 @@ class ForwardDynamics(nn.Module):
         ``table`` is :meth:`action_table` of the embeddings indexed by ``actions``. With ``scratch``
         the result lives in its memory (overwritten by the next call with the same scratch).
         """
-        out = self._layers(table, state, actions, self.net[1:], scratch).view(*actions.shape, -1)
+        out = self._layers(table, state, actions, tuple(self.net)[1:], scratch).view(*actions.shape, -1)
         mean = out[..., : self.latent_dim] if self.learned_variance else out
         if self.residual:
             mean = mean + state.unsqueeze(-2)
         return mean
 
-    def goal_offsets(self, table: torch.Tensor, state: torch.Tensor, actions: torch.Tensor, goal: torch.Tensor,
-                     scratch: ScratchMemory | None = None) -> tuple[torch.Tensor, bool]:
-        """``(values [..., k, L], goal_relative)``: the successors minus ``goal`` if ``goal_relative``, else the successors.
+    def goal_offset(self, goal: torch.Tensor) -> torch.Tensor | None:
+        """``b - x_g`` of the last linear layer ``x' = W r + b`` (``-x_g`` without a bias), for :meth:`goal_offsets`;
+        None when T does not end in a linear layer (its successors are not formed goal-relative).
 
-        With a last linear layer ``x' = W r + b`` the offset ``b - x_g`` is added to ``W r`` in place,
-        so the candidates' states are never written twice (and a learned variance is not computed).
+        It does not change along a search: compute it once and pass it to :meth:`goal_offsets`.
         """
         net = self.net
         if len(net) < 2 or type(net[-1]) is not nn.Linear:
+            return None
+        bias = net[-1].bias
+        return -goal if bias is None else bias[: self.latent_dim] - goal
+
+    def goal_offsets(self, table: torch.Tensor, state: torch.Tensor, actions: torch.Tensor, goal: torch.Tensor,
+                     scratch: ScratchMemory | None = None, goal_offset: torch.Tensor | None = None) -> tuple[torch.Tensor, bool]:
+        """``(values [..., k, L], goal_relative)``: the successors minus ``goal`` if ``goal_relative``, else the successors.
+
+        With a last linear layer ``x' = W r + b`` the offset ``b - x_g`` (:meth:`goal_offset` of ``goal``,
+        or given as ``goal_offset``) is added to ``W r`` in place, so the candidates' states are never written
+        twice (and a learned variance is not computed).
+        """
+        layers = tuple(self.net)
+        if len(layers) < 2 or type(layers[-1]) is not nn.Linear:
             return self.successors(table, state, actions, scratch), False
-        latent, last = self.latent_dim, net[-1]
-        out = self._layers(table, state, actions, net[1:-1], scratch)
-        offset = -goal if last.bias is None else last.bias[:latent] - goal
+        latent, last = self.latent_dim, layers[-1]
+        out = self._layers(table, state, actions, layers[1:-1], scratch)
+        offset = self.goal_offset(goal) if goal_offset is None else goal_offset
         if self.residual:
             offset = offset + state.unsqueeze(-2)
         values = torch.mm(out, last.weight[:latent].t(), out=_out(scratch, "T_last", (out.shape[0], latent), state))
@@ -407,35 +426,51 @@ class ConjugateDynamics(nn.Module):
             gates_in.view(*batch, 3 * size).add_(goal_gates)  # broadcast over the beams
         rows = gates_in.shape[0]
         shared = hidden is not None and hidden.shape[:-2] != batch
-        if shared and torch.broadcast_shapes(hidden.shape[:-2], batch) != batch:
+        if shared and not broadcasts_to(hidden.shape[:-2], batch):
             raise ValueError(f"recurrent state of shape {tuple(hidden.shape)} does not broadcast to the beams {tuple(batch)}")
         next_hidden = torch.empty(rows, layers, size, device=state.device, dtype=state.dtype)
         for k in range(layers):
             if k > 0:
                 gates_in = torch.addmm(tables.biases[k], next_hidden[:, k - 1], tables.input_weights[k - 1])
-            rz = gates_in[:, : 2 * size]
+            rz, i_n = gates_in.split((2 * size, size), dim=1)
+            out = next_hidden[:, k]
             if hidden is None:
-                h = None
-                h_n = tables.hidden_n_bias[k].expand(rows, size).clone()
-            elif shared:
+                rz.sigmoid_()
+                r, z = rz.split(size, dim=1)
+                n = torch.mul(tables.hidden_n_bias[k], r).add_(i_n).tanh_()  # tanh(W_in x + b_in + r b_hn)
+                torch.addcmul(n, z, n, value=-1.0, out=out)  # n - z n
+                continue
+            if shared:  # the children of a parent share its state: W_hh h once per parent, then broadcast
                 parent = hidden[..., k, :]
                 flat = parent.reshape(-1, size)
                 rz.view(*batch, 2 * size).add_(torch.mm(flat, tables.hidden_rz[k]).view(*parent.shape[:-1], 2 * size))
                 h_n = torch.addmm(tables.hidden_n_bias[k], flat, tables.hidden_n[k]).view(*parent.shape[:-1], size)
-                h_n = h_n.expand(*batch, size).contiguous().view(rows, size)  # written in place below
-                h = parent.expand(*batch, size).reshape(rows, size)
+                h, view = parent, (*batch, size)
             else:
                 h = hidden[..., k, :].reshape(-1, size)
                 rz.addmm_(h, tables.hidden_rz[k])
                 h_n = torch.addmm(tables.hidden_n_bias[k], h, tables.hidden_n[k])
+                view = (rows, size)
             rz.sigmoid_()
-            n = h_n.mul_(rz[:, :size]).add_(gates_in[:, 2 * size :]).tanh_()  # tanh(W_in x + b_in + r (W_hn h + b_hn))
-            if h is None:  # n - z n
-                torch.addcmul(n, rz[:, size:], n, value=-1.0, out=next_hidden[:, k])
-            else:
-                torch.lerp(n, h, rz[:, size:], out=next_hidden[:, k])  # (1 - z) n + z h
-        log_prior = torch.log_softmax(self.head(next_hidden[:, -1]), dim=-1).view(*batch, -1)
+            r, z = rz.split(size, dim=1)
+            n = torch.mul(h_n, r.view(view)).view(rows, size).add_(i_n).tanh_()  # tanh(W_in x + b_in + r (W_hn h + b_hn))
+            torch.lerp(n.view(view), h, z.view(view), out=out.view(view))  # (1 - z) n + z h
+        last = next_hidden[:, -1]
+        head = self.head
+        logits = F.linear(last, head.weight, head.bias) if type(head) is nn.Linear else head(last)
+        log_prior = torch.log_softmax(logits, dim=-1).view(*batch, -1)
         return log_prior, next_hidden.view(*batch, layers, size)
+
+
+def broadcasts_to(shape: Sequence[int], target: Sequence[int]) -> bool:
+    """Whether a tensor of ``shape`` broadcasts to ``target`` (``torch.broadcast_shapes(shape, target) == target``,
+    without its cost on the planners' hot path).
+
+    Examples:
+        >>> broadcasts_to((3, 1), (3, 4)), broadcasts_to((4,), (3, 4)), broadcasts_to((3, 4), (3, 1))
+        (True, True, False)
+    """
+    return len(shape) <= len(target) and all(s == 1 or s == t for s, t in zip(reversed(shape), reversed(target)))
 
 
 # T and P given as TensorDict modules --------------------------------------------------------------

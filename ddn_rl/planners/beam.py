@@ -203,50 +203,54 @@ class BeamPlanner(LatentMPCPlanner):
             return list(pool.map(run, blocks))
 
     def _search_block(self, ctx, start: SearchStart, horizon: int) -> dict:
+        # Indices into a step's children or beams are flat over the block's queries (LatentSearch.select), so
+        # every gather is one take / index_select; a single query (the interactive case) builds no index at all.
         search = self.search
         q, latent = start.state.shape
         k = self.num_expanded
         device, dtype = start.state.device, start.state.dtype
-        rows = torch.arange(q, device=device)[:, None]
         goal = start.goal[:, None]  # [q, 1, L]
         state = start.state[:, None]  # the beams: [q, n, L]
         prev = start.prev_action[:, None]
         hidden = None if start.hidden is None else start.hidden[:, None]
         cum = torch.zeros(q, 1, device=device, dtype=dtype)  # Σ log P of each beam
-        parents, actions, states = [], [], []
+        parents, actions, states = [], [], []  # per step [q, width]: flat index of the parent beam, action, state
         root_hidden = None
         goal_gates = search.goal_gates(ctx, goal)
+        goal_offset = search.goal_offset(ctx, goal[:, :, None])
         for t in range(horizon):
             log_prior, next_hidden = search.log_prior(ctx, state, prev, goal, hidden, goal_gates)
             if t == 0 and next_hidden is not None:
                 root_hidden = next_hidden[:, 0]
             cand_actions, cand_log_prior = search.candidates(log_prior, k, self.expansion, start.generator)  # [q, n, k]
-            cand_cum = cum[:, :, None] + cand_log_prior
+            cand_cum = cum.unsqueeze(-1) + cand_log_prior
             width = min(self.beam_width, cand_actions[0].numel())
             best, index, state = search.select(
-                ctx, state, cand_actions, goal, cand_cum, search.distance_weight(t, horizon), width
-            )  # best first
-            parent = torch.div(index, cand_actions.shape[-1], rounding_mode="floor")
-            prev = cand_actions.reshape(q, -1)[rows, index]
-            cum = cand_cum.reshape(q, -1)[rows, index]
+                ctx, state, cand_actions, goal, cand_cum, search.distance_weight(t, horizon), width, goal_offset
+            )  # best first; index flat over the block's q · n · k children
+            parent = torch.div(index, cand_actions.shape[-1], rounding_mode="floor")  # flat over the q · n beams
+            prev = cand_actions.take(index)
+            cum = cand_cum.take(index)
             if next_hidden is not None:  # one parent (the root): its state broadcasts over the children
-                hidden = next_hidden if next_hidden.shape[1] == 1 else next_hidden[rows, parent]
+                if next_hidden.shape[1] == 1:
+                    hidden = next_hidden
+                else:
+                    hidden = next_hidden.reshape(-1, *next_hidden.shape[2:]).index_select(0, parent.view(-1))
+                    hidden = hidden.view(q, width, *next_hidden.shape[2:])
             parents.append(parent)
             actions.append(prev)
             states.append(state)
-        # back-track every final beam (and the states of the best one)
-        beams = best.shape[1]
-        plans = torch.empty(q, beams, horizon, dtype=torch.long, device=device)
-        plan_states = torch.empty(q, horizon + 1, latent, dtype=dtype, device=device)
-        plan_states[:, 0] = start.state
-        index = torch.arange(beams, device=device).expand(q, beams)
-        for t in range(horizon - 1, -1, -1):
-            plans[:, :, t] = actions[t][rows, index]
-            plan_states[:, t + 1] = states[t][rows[:, 0], index[:, 0]]
-            index = parents[t][rows, index]
+        # back-track every final beam (and the states of the best one): `beam` indexes the flat beams of step t
+        columns, best_states = [actions[-1]], [states[-1][:, 0]]
+        beam = parents[-1]
+        for t in range(horizon - 2, -1, -1):
+            columns.append(actions[t].take(beam))
+            best_states.append(states[t].reshape(-1, latent).index_select(0, beam[:, 0]))
+            beam = parents[t].take(beam)
+        best_states.append(start.state)
         return {
-            "plans": plans,
-            "plan_states": plan_states,
+            "plans": torch.stack(columns[::-1], dim=-1),
+            "plan_states": torch.stack(best_states[::-1], dim=1),
             "plans_score": best,
             "plans_log_prob": cum,
             "root_hidden": root_hidden,

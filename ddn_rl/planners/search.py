@@ -62,7 +62,7 @@ import torch
 
 from ddn_rl.envs.latent import all_finite, squared_distance
 from ddn_rl.envs.score import GOAL_TERMS, MODES, SCORES, PlanScore
-from ddn_rl.modules.dynamics import ScratchMemory
+from ddn_rl.modules.dynamics import ScratchMemory, broadcasts_to
 
 __all__ = ["MODES", "EXPANSIONS", "SCORES", "GOAL_TERMS", "LatentSearch", "PlanningInputError", "SearchStart", "resolve_mode"]
 
@@ -122,6 +122,19 @@ class SearchContext:
     def buffer(self, name: str, shape: tuple, like: torch.Tensor) -> torch.Tensor:
         """A scratch tensor of ``shape`` (contents undefined), reused by later calls with the same name."""
         return self.scratch.buffer(name, shape, like)
+
+
+def flat_index(index: torch.Tensor, per_query: int) -> torch.Tensor:
+    """``index [q, m]`` into each query's ``per_query`` items -> the same items' index into all ``q · per_query``."""
+    if index.shape[0] == 1:  # one query: already flat (and no op for the interactive case)
+        return index
+    return index + torch.arange(0, index.shape[0] * per_query, per_query, device=index.device)[:, None]
+
+
+def parent_rows(state: torch.Tensor, index: torch.Tensor, k: int) -> torch.Tensor:
+    """The parents ``[q, m, L]`` (of ``state [q, n, L]``) of the children at flat ``index [q, m]``, ``k`` per parent."""
+    parents = torch.div(index, k, rounding_mode="floor")
+    return state.reshape(-1, state.shape[-1]).index_select(0, parents.view(-1)).view(*index.shape, state.shape[-1])
 
 
 def _versions(params) -> tuple:
@@ -283,11 +296,7 @@ class LatentSearch:
             return torch.full(shape, -math.log(self.num_actions), device=state.device, dtype=state.dtype), None
         batch = state.shape[:-1]
         if hidden is not None and hidden.shape[:-2] != batch:
-            try:
-                shared = torch.broadcast_shapes(hidden.shape[:-2], batch) == batch
-            except RuntimeError:
-                shared = False
-            if not shared:
+            if not broadcasts_to(hidden.shape[:-2], batch):
                 raise PlanningInputError(f"recurrent state of shape {tuple(hidden.shape)} does not broadcast to the beams {tuple(batch)}")
             if ctx.prior_tables is None:
                 hidden = hidden.expand(*batch, *hidden.shape[-2:])
@@ -313,8 +322,8 @@ class LatentSearch:
         if expansion == "sample":
             uniform = torch.rand(log_prior.shape, device=log_prior.device, dtype=log_prior.dtype, generator=generator).clamp_(1e-20, 1.0)
             keys = log_prior - torch.log(-torch.log(uniform))
-        actions = keys.topk(k, dim=-1, sorted=False).indices  # their order does not matter
-        return actions, log_prior.gather(-1, actions)
+        values, actions = keys.topk(k, dim=-1, sorted=False)  # their order does not matter
+        return actions, values if keys is log_prior else log_prior.gather(-1, actions)
 
     def successors(self, ctx: SearchContext, state: torch.Tensor, actions: torch.Tensor, reuse: bool = False) -> torch.Tensor:
         """Next states for every (state, action) pair: ``state [..., L]``, ``actions [..., k]`` -> ``[..., k, L]``.
@@ -331,8 +340,15 @@ class LatentSearch:
             return fd(expanded, self.ddn.embed(actions)).mean
         return fd.successors(ctx.dynamics_table, state, actions, ctx.scratch if reuse else None)
 
+    def goal_offset(self, ctx: SearchContext, goal: torch.Tensor) -> torch.Tensor | None:
+        """T's goal offset for :meth:`expand` (``T.goal_offset``), computed once per search; None if T has none."""
+        fd = self.ddn.forward_dynamics
+        if self.mode == "no_t" or ctx.dynamics_table is None or not hasattr(fd, "goal_offset"):
+            return None
+        return fd.goal_offset(goal)
+
     def expand(self, ctx: SearchContext, state: torch.Tensor, actions: torch.Tensor, goal: torch.Tensor, cum_log_prior: torch.Tensor,
-               distance_weight: float = 1.0):
+               distance_weight: float = 1.0, goal_offset: torch.Tensor | None = None):
         """Successors and plan scores of every (state, action) pair, in the context's scratch memory.
 
         ``state [..., L]``, ``actions [..., k]``, ``goal`` broadcastable to ``[..., k, L]``, ``cum_log_prior
@@ -340,41 +356,49 @@ class LatentSearch:
         ``values + goal`` if ``goal_relative`` else ``values``. Same results as :meth:`successors` then
         :meth:`score`, but T's ``goal_offsets`` kernel writes ``x' - x_g`` directly where it can, so the
         candidates' states are never written twice. The values are overwritten by the next call.
+        ``goal_offset``: :meth:`goal_offset` of ``goal`` (optional).
         """
         if self.mode == "no_t" or ctx.dynamics_table is None:
             states = self.successors(ctx, state, actions, reuse=True)
             return states, self.score(states, goal, cum_log_prior, ctx, distance_weight), False
-        values, goal_relative = self.ddn.forward_dynamics.goal_offsets(ctx.dynamics_table, state, actions, goal, ctx.scratch)
+        fd = self.ddn.forward_dynamics
+        if goal_offset is None:
+            values, goal_relative = fd.goal_offsets(ctx.dynamics_table, state, actions, goal, ctx.scratch)
+        else:
+            values, goal_relative = fd.goal_offsets(ctx.dynamics_table, state, actions, goal, ctx.scratch, goal_offset)
         if not goal_relative:
             return values, self.score(values, goal, cum_log_prior, ctx, distance_weight), False
         sq = torch.linalg.vector_norm(values, dim=-1).square_()
         return values, self.plan_score(sq, cum_log_prior, distance_weight, inplace=True), True
 
     def select(self, ctx: SearchContext, state: torch.Tensor, actions: torch.Tensor, goal: torch.Tensor,
-               cum_log_prior: torch.Tensor, distance_weight: float, width: int) -> tuple:
+               cum_log_prior: torch.Tensor, distance_weight: float, width: int, goal_offset: torch.Tensor | None = None) -> tuple:
         """The ``width`` best children of each query's beams: ``(scores [q, width] best first, index [q, width], states [q, width, L])``.
 
         ``state [q, n, L]`` are the beams, ``actions [q, n, k]`` the actions they expand with ``Σ log P``
-        ``cum_log_prior [q, n, k]``, ``goal [q, 1, L]``; ``index`` points into the ``n · k`` children and
-        ``states`` are the chosen children's. The children are ranked by :meth:`score` with ``distance_weight``:
-        ``no_t``: by ``Σ log P``, the states stay the parents'; ``distance_weight == 0`` (the likelihood
-        score's partial plans with ``goal_term="final"``): by ``λ Σ log P``, which does not depend on the
-        children's states, so T steps only the ``width`` survivors; otherwise T steps and scores every
-        child (:meth:`expand`).
+        ``cum_log_prior [q, n, k]``, ``goal [q, 1, L]``; ``index`` is *flat*: it points into all ``q · n · k``
+        children (query ``i``'s are ``i · n · k`` to ``(i + 1) · n · k - 1``), so that the beam search gathers
+        with it in one ``take`` / ``index_select``; ``states`` are the chosen children's. The children are ranked
+        by :meth:`score` with ``distance_weight``: ``no_t``: by ``Σ log P``, the states stay the parents';
+        ``distance_weight == 0`` (the likelihood score's partial plans with ``goal_term="final"``): by ``λ Σ log P``,
+        which does not depend on the children's states, so T steps only the ``width`` survivors; otherwise T
+        steps and scores every child (:meth:`expand`; ``goal_offset``: :meth:`goal_offset` of ``goal[:, :, None]``).
         """
         q, n, k = actions.shape
-        rows = torch.arange(q, device=state.device)[:, None]
+        latent = state.shape[-1]
         if not self.uses_dynamics:
             best, index = cum_log_prior.reshape(q, -1).topk(width, dim=1)
-            return best, index, state[rows, torch.div(index, k, rounding_mode="floor")]
+            index = flat_index(index, n * k)
+            return best, index, parent_rows(state, index, k)
         if distance_weight == 0.0:
             best, index = self.plan_score(None, cum_log_prior, 0.0).reshape(q, -1).topk(width, dim=1)
-            parents = state[rows, torch.div(index, k, rounding_mode="floor")]
-            chosen = actions.reshape(q, -1)[rows, index]
-            return best, index, self.successors(ctx, parents, chosen[..., None])[..., 0, :]
-        values, scores, relative = self.expand(ctx, state, actions, goal[:, :, None], cum_log_prior, distance_weight)
+            index = flat_index(index, n * k)
+            parents = parent_rows(state, index, k)
+            return best, index, self.successors(ctx, parents, actions.take(index)[..., None])[..., 0, :]
+        values, scores, relative = self.expand(ctx, state, actions, goal[:, :, None], cum_log_prior, distance_weight, goal_offset)
         best, index = scores.reshape(q, -1).topk(width, dim=1)
-        states = values.reshape(q, -1, values.shape[-1])[rows, index]
+        index = flat_index(index, n * k)
+        states = values.reshape(-1, latent).index_select(0, index.view(-1)).view(q, width, latent)
         if relative:
             states += goal
         return best, index, states
