@@ -199,9 +199,9 @@ class LatentMPCPlanner(MPCPlannerBase):
             if result.get("root_hidden") is not None:
                 out["plan_recurrent_state"] = result["root_hidden"]
         shape = start.batch_shape
-        for key, value in out.items():
-            td.set(key, value.reshape(*shape, *value.shape[1:]))
-        return td
+        if len(shape) != 1:  # flat queries already have td's batch shape
+            out = {key: value.reshape(*shape, *value.shape[1:]) for key, value in out.items()}
+        return td.update(out)
 
     def plan_first_action(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor | None]:
         """MPC step: plan over the steps left to the env's horizon; ``(first action [*B], P's state after it or None)``.

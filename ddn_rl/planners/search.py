@@ -141,6 +141,23 @@ def _versions(params) -> tuple:
     return tuple((p._version, p.data_ptr(), p.device) for p in params)
 
 
+def _parameter_list(module: torch.nn.Module) -> list:
+    """Every parameter of ``module`` and its submodules, in a fixed order (shared ones once per place).
+
+    A plain walk over ``_modules`` / ``_parameters``: what :meth:`LatentSearch.context` checks the weights
+    with on every search, at a few microseconds instead of ``Module.parameters()``'s generators.
+    """
+    out, stack, seen = [], [module], set()
+    while stack:
+        m = stack.pop()
+        if id(m) in seen:
+            continue
+        seen.add(id(m))
+        out.extend(p for p in m._parameters.values() if p is not None)
+        stack.extend(c for c in m._modules.values() if c is not None)
+    return out
+
+
 class LatentSearch:
     """Proposals, successors and scores of DDN's latent search (module docstring) for one model.
 
@@ -257,7 +274,7 @@ class LatentSearch:
         through ``param.data``, which bypass the version counters, are not seen: call
         :meth:`clear_cache` after those. Each call returns fresh scratch memory.
         """
-        params = list(self.ddn.parameters())
+        params = _parameter_list(self.ddn)
         cached = self._tables
         if cached is not None:
             refs, versions, tables = cached
