@@ -171,16 +171,19 @@ class ForwardDynamics(nn.Module):
         return embeddings @ weight if first.bias is None else torch.addmm(first.bias, embeddings, weight)
 
     def _layers(self, table, state, actions, layers, scratch) -> torch.Tensor:
-        """The first pre-activation ``table[a] + W_x x`` for every (state, action) pair, then ``layers``: ``[rows, width]``.
+        """The first pre-activation ``table[a] + W_x x`` for every (state, action) pair, then ``layers[1:]``: ``[rows, width]``.
 
-        ``W_x x`` is computed once per state; with ``scratch`` every result lives in its memory.
+        ``layers`` starts with T's first linear layer (a tuple of ``self.net``'s, taken once per call: indexing
+        ``nn.Sequential`` costs more than the small ops here). ``W_x x`` is computed once per state; with
+        ``scratch`` every result lives in its memory.
         """
-        first = self.net[0]
+        first = layers[0]
         rows = actions.numel()
         state_term = state @ first.weight[:, : self.latent_dim].t()  # [..., hidden], once per state
         out = torch.index_select(table, 0, actions.reshape(-1), out=_out(scratch, "T0", (rows, first.out_features), state))
         out.view(*actions.shape, -1).add_(state_term.unsqueeze(-2))  # T's first pre-activation, in memory we own
-        for i, layer in enumerate(layers, start=1):
+        for i in range(1, len(layers)):
+            layer = layers[i]
             if type(layer) is nn.ReLU:
                 out = out.relu_()
             elif type(layer) is nn.Linear:
@@ -196,7 +199,7 @@ class ForwardDynamics(nn.Module):
         ``table`` is :meth:`action_table` of the embeddings indexed by ``actions``. With ``scratch``
         the result lives in its memory (overwritten by the next call with the same scratch).
         """
-        out = self._layers(table, state, actions, tuple(self.net)[1:], scratch).view(*actions.shape, -1)
+        out = self._layers(table, state, actions, tuple(self.net), scratch).view(*actions.shape, -1)
         mean = out[..., : self.latent_dim] if self.learned_variance else out
         if self.residual:
             mean = mean + state.unsqueeze(-2)
@@ -226,7 +229,7 @@ class ForwardDynamics(nn.Module):
         if len(layers) < 2 or type(layers[-1]) is not nn.Linear:
             return self.successors(table, state, actions, scratch), False
         latent, last = self.latent_dim, layers[-1]
-        out = self._layers(table, state, actions, layers[1:-1], scratch)
+        out = self._layers(table, state, actions, layers[:-1], scratch)
         offset = self.goal_offset(goal) if goal_offset is None else goal_offset
         if self.residual:
             offset = offset + state.unsqueeze(-2)
@@ -429,32 +432,30 @@ class ConjugateDynamics(nn.Module):
         if shared and not broadcasts_to(hidden.shape[:-2], batch):
             raise ValueError(f"recurrent state of shape {tuple(hidden.shape)} does not broadcast to the beams {tuple(batch)}")
         next_hidden = torch.empty(rows, layers, size, device=state.device, dtype=state.dtype)
+        two = 2 * size
         for k in range(layers):
             if k > 0:
                 gates_in = torch.addmm(tables.biases[k], next_hidden[:, k - 1], tables.input_weights[k - 1])
-            rz, i_n = gates_in.split((2 * size, size), dim=1)
-            out = next_hidden[:, k]
+            rz, i_n, out = gates_in[:, :two], gates_in[:, two:], next_hidden[:, k]
             if hidden is None:
                 rz.sigmoid_()
-                r, z = rz.split(size, dim=1)
-                n = torch.mul(tables.hidden_n_bias[k], r).add_(i_n).tanh_()  # tanh(W_in x + b_in + r b_hn)
-                torch.addcmul(n, z, n, value=-1.0, out=out)  # n - z n
-                continue
-            if shared:  # the children of a parent share its state: W_hh h once per parent, then broadcast
+                n = torch.mul(tables.hidden_n_bias[k], rz[:, :size]).add_(i_n).tanh_()  # tanh(W_in x + b_in + r b_hn)
+                torch.addcmul(n, rz[:, size:], n, value=-1.0, out=out)  # n - z n
+            elif shared:  # the children of a parent share its state: W_hh h once per parent, broadcast over them
                 parent = hidden[..., k, :]
-                flat = parent.reshape(-1, size)
-                rz.view(*batch, 2 * size).add_(torch.mm(flat, tables.hidden_rz[k]).view(*parent.shape[:-1], 2 * size))
-                h_n = torch.addmm(tables.hidden_n_bias[k], flat, tables.hidden_n[k]).view(*parent.shape[:-1], size)
-                h, view = parent, (*batch, size)
+                flat, parents = parent.reshape(-1, size), parent.shape[:-1]
+                rz.view(*batch, two).add_(torch.mm(flat, tables.hidden_rz[k]).view(*parents, two))
+                h_n = torch.addmm(tables.hidden_n_bias[k], flat, tables.hidden_n[k]).view(*parents, size)
+                rz.sigmoid_()
+                n = torch.mul(h_n, rz[:, :size].view(*batch, size)).view(rows, size).add_(i_n).tanh_()
+                torch.lerp(n.view(*batch, size), parent, rz[:, size:].view(*batch, size), out=out.view(*batch, size))
             else:
                 h = hidden[..., k, :].reshape(-1, size)
                 rz.addmm_(h, tables.hidden_rz[k])
                 h_n = torch.addmm(tables.hidden_n_bias[k], h, tables.hidden_n[k])
-                view = (rows, size)
-            rz.sigmoid_()
-            r, z = rz.split(size, dim=1)
-            n = torch.mul(h_n, r.view(view)).view(rows, size).add_(i_n).tanh_()  # tanh(W_in x + b_in + r (W_hn h + b_hn))
-            torch.lerp(n.view(view), h, z.view(view), out=out.view(view))  # (1 - z) n + z h
+                rz.sigmoid_()
+                n = h_n.mul_(rz[:, :size]).add_(i_n).tanh_()  # tanh(W_in x + b_in + r (W_hn h + b_hn))
+                torch.lerp(n, h, rz[:, size:], out=out)  # (1 - z) n + z h
         last = next_hidden[:, -1]
         head = self.head
         logits = F.linear(last, head.weight, head.bias) if type(head) is nn.Linear else head(last)

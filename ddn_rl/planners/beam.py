@@ -224,7 +224,7 @@ class BeamPlanner(LatentMPCPlanner):
                 root_hidden = next_hidden[:, 0]
             cand_actions, cand_log_prior = search.candidates(log_prior, k, self.expansion, start.generator)  # [q, n, k]
             cand_cum = cum.unsqueeze(-1) + cand_log_prior
-            width = min(self.beam_width, cand_actions[0].numel())
+            width = min(self.beam_width, cand_actions.shape[1] * cand_actions.shape[2])
             best, index, state = search.select(
                 ctx, state, cand_actions, goal, cand_cum, search.distance_weight(t, horizon), width, goal_offset
             )  # best first; index flat over the block's q · n · k children
