@@ -94,6 +94,11 @@ class ScratchMemory:
         self.buffers: dict[str, torch.Tensor] = {}
         self._views: dict[tuple, torch.Tensor] = {}  # (name, shape) -> the view last handed out
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the buffers."""
+        return sum(b.numel() * b.element_size() for b in self.buffers.values())
+
     def buffer(self, name: str, shape: tuple, like: torch.Tensor) -> torch.Tensor:
         """A tensor of ``shape`` (contents undefined), reused by later calls with the same name."""
         view = self._views.get((name, shape))

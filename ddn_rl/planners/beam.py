@@ -46,7 +46,7 @@ from ddn_rl.modules.dynamics import ScratchMemory
 from ddn_rl.planners.base import LatentMPCPlanner, intra_op_threads
 from ddn_rl.planners.search import PlanningInputError, SearchStart, positive_int
 
-__all__ = ["BeamPlanner", "CPU_CHUNK_SIZE", "CUDA_CHUNK_SIZE", "CPU_MAX_CANDIDATES", "CUDA_MAX_CANDIDATES"]
+__all__ = ["BeamPlanner", "CPU_CHUNK_SIZE", "CUDA_CHUNK_SIZE", "CPU_MAX_CANDIDATES", "CUDA_MAX_CANDIDATES", "KEPT_SCRATCH_BYTES"]
 
 #: queries per block on CPU: 16-64 measured alike on a 2-core Xeon (benchmarks/plan.py), 32 best
 CPU_CHUNK_SIZE = 32
@@ -57,6 +57,10 @@ CUDA_CHUNK_SIZE = 1024
 CPU_MAX_CANDIDATES = 16_384
 #: the same on CUDA (a block of 1,024 queries at η = k = 20 holds 409,600)
 CUDA_MAX_CANDIDATES = 1 << 19
+#: scratch memory a planner keeps between the searches of one thread, at most (bytes): a single query's
+#: candidate buffers (about 0.4 MB at η = k = 20, L = 128) are then not allocated and paged in on every call
+#: (measured 0.18 ms of a 1.9 ms search here); a larger batch's are freed after its search
+KEPT_SCRATCH_BYTES = 4 << 20
 
 
 class BeamPlanner(LatentMPCPlanner):
@@ -107,6 +111,7 @@ class BeamPlanner(LatentMPCPlanner):
         self.chunk_size = self._size_or_auto("chunk_size", chunk_size)
         self.max_candidates = self._size_or_auto("max_candidates", max_candidates)
         self.workers = None if workers is None else positive_int("workers", workers)
+        self._kept_scratch: dict[int, ScratchMemory] = {}  # thread id -> its small scratch memory (KEPT_SCRATCH_BYTES)
 
     @staticmethod
     def _size_or_auto(name: str, value):
@@ -156,7 +161,9 @@ class BeamPlanner(LatentMPCPlanner):
     def _search(self, start: SearchStart, horizon: int) -> dict:
         n = start.state.shape[0]
         step = self._blocks(start.state.device, n)
-        ctx = self.search.context()
+        thread = threading.get_ident()  # one search at a time per thread: its kept scratch is its own
+        scratch = self._kept_scratch.pop(thread, None) or ScratchMemory()
+        ctx = dataclasses.replace(self.search.context(), scratch=scratch)
         blocks = [
             SearchStart(
                 start.state[i : i + step],
@@ -178,6 +185,8 @@ class BeamPlanner(LatentMPCPlanner):
             parts = self._search_blocks_in_threads(ctx, blocks, horizon, min(workers, len(blocks)))
         else:
             parts = [self._search_block(ctx, block, horizon) for block in blocks]
+        if scratch.nbytes <= KEPT_SCRATCH_BYTES:
+            self._kept_scratch[thread] = scratch
         if len(parts) == 1:
             return parts[0]
         return {k: None if parts[0][k] is None else torch.cat([p[k] for p in parts]) for k in parts[0]}
