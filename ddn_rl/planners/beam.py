@@ -205,6 +205,10 @@ class BeamPlanner(LatentMPCPlanner):
             own = getattr(local, "ctx", None)
             if own is None:  # the tables are shared, the scratch memory is per thread
                 own = local.ctx = dataclasses.replace(ctx, scratch=ScratchMemory())
+                # torch sets a new thread's OpenMP / MKL thread count lazily, at its first parallel op: set it
+                # before the first matmul, whose rounding depends on it (else the thread's first block can
+                # differ in the last bit from the same block searched elsewhere)
+                torch.set_num_threads(1)
             with torch.set_grad_enabled(grad):
                 return self._search_block(own, block, horizon)
 
