@@ -142,7 +142,7 @@ def _versions(params) -> tuple:
 
 
 def _parameter_list(module: torch.nn.Module) -> list:
-    """Every parameter of ``module`` and its submodules, in a fixed order (shared ones once per place).
+    """Every parameter of ``module`` and its submodules, in a fixed order (a submodule shared by two parents once).
 
     A plain walk over ``_modules`` / ``_parameters``: what :meth:`LatentSearch.context` checks the weights
     with on every search, at a few microseconds instead of ``Module.parameters()``'s generators.
