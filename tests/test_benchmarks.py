@@ -76,6 +76,15 @@ def test_action_contrast_blocks_benchmark_smoke(tmp_path):
     assert check["kernel"] == pytest.approx(check["blocks"], rel=1e-5) and result["ratio_blocks_over_kernel"] > 0
 
 
+def test_ddn_step_parts_benchmark_smoke(tmp_path):
+    out = tmp_path / "parts.json"
+    run("ddn_step_parts.py", "--batch-size", "8", "--obs-dim", "32", "--steps", "1", "--repeats", "1", "--out", str(out), tmp_path=tmp_path)
+    result = json.loads(out.read_text())
+    check = result["loss_goal_contrast_check"]
+    assert check["default"] == pytest.approx(check["plain_rollout"], rel=1e-5)
+    assert set(result["median_step_s"]) == {"default", "plain_rollout", "no_goal_contrast", "no_action_contrast", "neither"}
+
+
 def test_compare_time_benchmark_smoke(tmp_path):
     """This checkout against itself on the smoke preset (two systems): both runs recorded, the same tables."""
     out = tmp_path / "compare_time.json"

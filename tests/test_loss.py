@@ -397,3 +397,30 @@ def test_a_users_own_t_and_p_as_tensordict_modules_plug_into_the_loss():
         assert torch.allclose(out[key], reference[key], atol=1e-6), key
     total(out).backward()
     assert t.net[0].weight.grad is not None and p.gru.weight_hh_l0.grad is not None
+
+
+@pytest.mark.parametrize("residual", [False, True])
+def test_the_rollout_through_t_s_action_table_equals_t_s_own_calls(residual):
+    """The goal contrast's and the rollout NLL's rollout uses T's factorised first layer: the same means
+    (up to fp32 rounding) and gradients as T called step by step on the embedded actions."""
+    ddn, batch = make_ddn(residual=residual), make_batch()
+    loss = DDNLoss(ddn, goal_contrast_weight=1.0, rollout_weight=1.0)
+    start = ddn.encode(batch["observation"][:, 0])
+    fast = loss._rollout(start, batch["action"])
+    state, plain = start, []
+    for t in range(T):
+        state = ddn.forward_dynamics(state, ddn.embed(batch["action"][:, t])).mean
+        plain.append(state)
+    for a, b in zip(fast, plain):
+        assert torch.allclose(a.mean, b, atol=1e-5)
+    params = list(ddn.parameters())
+    g_fast = torch.autograd.grad(fast[-1].mean.square().sum(), params, allow_unused=True, retain_graph=True)
+    g_plain = torch.autograd.grad(plain[-1].square().sum(), params, allow_unused=True)
+    for a, b in zip(g_fast, g_plain):
+        assert (a is None) == (b is None) and (a is None or torch.allclose(a, b, atol=1e-4))
+
+
+def test_a_t_with_a_learned_variance_rolls_out_with_its_own_calls():
+    ddn, batch = make_ddn(learned_variance=True), make_batch()
+    preds = DDNLoss(ddn, goal_contrast_weight=1.0)._rollout(ddn.encode(batch["observation"][:, 0]), batch["action"])
+    assert all(p.log_var is not None for p in preds)  # its NLL needs the variance head

@@ -100,6 +100,7 @@ from tensordict.utils import NestedKey, unravel_key_list
 from torchrl.objectives.common import LossModule
 
 from ddn_rl.modules.ddn import DualDynamicsNetwork
+from ddn_rl.modules.dynamics import GaussianPrediction
 from ddn_rl.modules.transition_scores import transition_scores
 
 ACTION_INPUTS = ("soft", "hard", "teacher")
@@ -395,6 +396,16 @@ class DDNLoss(LossModule):
     def _rollout(self, start: torch.Tensor, actions: torch.Tensor):
         """T's open-loop rollout from ``start [N, L]`` on integer ``actions [N, T]``: predictions per step."""
         world_model, state, preds = self.ddn.forward_dynamics, start, []
+        table = None
+        if hasattr(world_model, "action_table") and not getattr(world_model, "learned_variance", True):
+            # T's first layer split into its state and action halves (the action half a [A, H] table, no
+            # [N, T, L_a] embeddings and a first layer half as wide); the same means up to fp32 rounding
+            table = world_model.action_table(self.ddn.action_embedding.all_actions())
+        if table is not None:
+            for t in range(actions.shape[1]):
+                state = world_model.successors(table, state, actions[:, t : t + 1])[:, 0]
+                preds.append(GaussianPrediction(state, None))
+            return preds
         embedded = self.ddn.embed(actions)
         for t in range(actions.shape[1]):
             pred = world_model(state, embedded[:, t])
