@@ -102,3 +102,15 @@ def test_ddn_loss_with_the_kernel_equals_the_loss_without_it(residual, monkeypat
             assert (a is None or a.abs().sum() == 0) and (b is None or b.abs().sum() == 0)
         else:
             assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_every_action_is_recognised_and_gives_the_gathered_scores():
+    T = ForwardDynamics(5, 3, (8,), residual=True)
+    table = T.action_table(torch.randn(7, 3))  # 6 actions and a start token
+    every = torch.arange(6).expand(4, 6)
+    assert kernel._is_every_action(every, 7) and kernel._is_every_action(every.clone(), 7)
+    assert not kernel._is_every_action(every.flip(1), 7) and not kernel._is_every_action(torch.arange(8).expand(4, 8), 7)
+    x, y = torch.randn(4, 5), torch.randn(4, 5)
+    broadcast = transition_scores(T, table, x, every, y)
+    gathered = transition_scores(T, table, x, every.flip(1), y).flip(1)
+    assert torch.allclose(broadcast, gathered, atol=1e-6)

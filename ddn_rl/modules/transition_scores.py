@@ -11,7 +11,11 @@ the default ``forward_layers: 2``, with or without ``residual`` and ``learned_va
 rows that stay in cache, and its backward is written out: the gradient of the logits is taken
 through T's last layer, the ReLU mask and the first layer in one pass over each block, instead of
 autograd's chain of saved elementwise results, and T's bias, the residual and the target are added
-to the candidates in one pass. Values and gradients equal the plain computation's up to fp32
+to the candidates in one pass. Each block's saved tensors are their own allocation (a few MB, which the
+allocator reuses from step to step; one tensor for all the blocks, tens of MB, came from fresh pages
+on every call, and their first writes cost as much as the arithmetic). With every action a candidate
+(the default contrast), the first layer is a broadcast sum of the table and the state terms, without
+a gather. Values and gradients equal the plain computation's up to fp32
 rounding (the same sums in another order; tests). A T of another form returns None, and the caller
 keeps the plain computation.
 
@@ -73,19 +77,30 @@ def transition_scores(world_model, table: torch.Tensor, state: torch.Tensor, act
     rows = max(1, BLOCK_ELEMENTS // (actions.shape[1] * width))
     return _TransitionScores.apply(
         state, targets, table, first.weight[:, :latent], last.weight[:latent], last.bias[:latent],
-        actions, bool(world_model.residual), rows,
+        actions, bool(world_model.residual), rows, _is_every_action(actions, table.shape[0]),
     )
+
+
+def _is_every_action(actions: torch.Tensor, table_rows: int) -> bool:
+    """Whether every row of ``actions`` is ``0, 1, …, C - 1`` (the contrast over the whole vocabulary): then the
+    first layer is a broadcast sum of the table and the state terms, with no gather (one pass, not two)."""
+    c = actions.shape[1]
+    if c > table_rows:
+        return False
+    row = torch.arange(c, device=actions.device)
+    return bool((actions[0] == row).all()) and (actions.stride(0) == 0 or bool((actions == row).all()))
 
 
 class _TransitionScores(torch.autograd.Function):
     """``-½ ‖W₂ relu(table[a] + W_x x) + b₂ (+ x) - y‖²`` over ``[N, C]`` candidates, in blocks of ``rows`` states."""
 
     @staticmethod
-    def forward(ctx, state, targets, table, w_state, w_out, b_out, actions, residual, rows):
+    def forward(ctx, state, targets, table, w_state, w_out, b_out, actions, residual, rows, every_action):
         n, c = actions.shape
         width, latent = table.shape[1], w_out.shape[0]
-        hidden = torch.empty(n, c, width, dtype=state.dtype, device=state.device)  # relu(z), kept for the backward
-        diff = torch.empty(n, c, latent, dtype=state.dtype, device=state.device)  # T(x, a) - y, kept for the backward
+        # relu(z) and T(x, a) - y of each block, kept for the backward: one allocation a block (a few MB, which
+        # the allocator reuses from step to step), not one for all (tens of MB, fresh pages on every call)
+        hidden, diff = [], []
         logits = torch.empty(n, c, dtype=state.dtype, device=state.device)
         state_term = state @ w_state.t()  # W_x x, once per state
         offset = b_out - targets  # T(x, a) - y = W₂ r + (b₂ (+ x) - y): one pass over the candidates, not three
@@ -93,13 +108,20 @@ class _TransitionScores(torch.autograd.Function):
             offset += state
         for lo in range(0, n, rows):
             hi = min(n, lo + rows)
-            z = torch.index_select(table, 0, actions[lo:hi].reshape(-1), out=hidden[lo:hi].view(-1, width))
-            z.view(hi - lo, c, width).add_(state_term[lo:hi, None]).relu_()
-            d = torch.mm(z, w_out.t(), out=diff[lo:hi].view(-1, latent)).view(hi - lo, c, latent).add_(offset[lo:hi, None])
+            if every_action:
+                z = torch.add(table[:c], state_term[lo:hi, None]).view(-1, width)
+            else:
+                z = torch.index_select(table, 0, actions[lo:hi].reshape(-1))
+                z.view(hi - lo, c, width).add_(state_term[lo:hi, None])
+            z.relu_()
+            d = torch.mm(z, w_out.t()).view(hi - lo, c, latent).add_(offset[lo:hi, None])
             torch.linalg.vector_norm(d, dim=-1, out=logits[lo:hi])
+            hidden.append(z)
+            diff.append(d)
         logits.square_().mul_(-0.5)
         ctx.save_for_backward(state, actions, w_state, w_out)
         ctx.hidden, ctx.diff, ctx.residual, ctx.rows, ctx.table_shape = hidden, diff, residual, rows, table.shape
+        ctx.every_action = every_action
         return logits
 
     @staticmethod
@@ -108,23 +130,24 @@ class _TransitionScores(torch.autograd.Function):
         state, actions, w_state, w_out = ctx.saved_tensors
         hidden, diff, residual, rows = ctx.hidden, ctx.diff, ctx.residual, ctx.rows
         n, c = actions.shape
-        width, latent = hidden.shape[-1], diff.shape[-1]
+        width, latent = hidden[0].shape[-1], diff[0].shape[-1]
         need = ctx.needs_input_grad
         grad_out_w = torch.zeros_like(w_out)
-        grad_out_b = torch.zeros(latent, dtype=diff.dtype, device=diff.device)
-        grad_table = torch.zeros(ctx.table_shape, dtype=diff.dtype, device=diff.device)
-        grad_state_term = torch.empty(n, width, dtype=diff.dtype, device=diff.device)
-        grad_targets = torch.empty(n, latent, dtype=diff.dtype, device=diff.device) if need[1] else None
-        grad_state = torch.zeros(n, latent, dtype=diff.dtype, device=diff.device) if need[0] else None
-        grad_v = torch.empty(min(rows, n) * c, latent, dtype=diff.dtype, device=diff.device)
-        grad_z = torch.empty(min(rows, n) * c, width, dtype=diff.dtype, device=diff.device)
+        like = dict(dtype=grad.dtype, device=grad.device)
+        grad_out_b = torch.zeros(latent, **like)
+        grad_table = torch.zeros(ctx.table_shape, **like)
+        grad_state_term = torch.empty(n, width, **like)
+        grad_targets = torch.empty(n, latent, **like) if need[1] else None
+        grad_state = torch.zeros(n, latent, **like) if need[0] else None
+        grad_v = torch.empty(min(rows, n) * c, latent, **like)
+        grad_z = torch.empty(min(rows, n) * c, width, **like)
         neg_grad = -grad
-        for lo in range(0, n, rows):
+        for block, lo in enumerate(range(0, n, rows)):
             hi = min(n, lo + rows)
             m = (hi - lo) * c
-            r = hidden[lo:hi].view(m, width)
+            r = hidden[block]
             # d logit / d T(x, a) = -(T(x, a) - y)
-            g_v = torch.mul(diff[lo:hi], neg_grad[lo:hi, :, None], out=grad_v[:m].view(hi - lo, c, latent))
+            g_v = torch.mul(diff[block], neg_grad[lo:hi, :, None], out=grad_v[:m].view(hi - lo, c, latent))
             per_state = g_v.sum(1)  # [rows, L]: Σ over the candidates
             if grad_targets is not None:
                 torch.neg(per_state, out=grad_targets[lo:hi])
@@ -135,10 +158,13 @@ class _TransitionScores(torch.autograd.Function):
             grad_out_w.addmm_(g_v.t(), r)
             g_z = torch.mm(g_v, w_out, out=grad_z[:m])
             torch.ops.aten.threshold_backward.grad_input(g_z, r, 0.0, grad_input=g_z)  # through the ReLU, in place
-            grad_table.index_add_(0, actions[lo:hi].reshape(-1), g_z)
+            if ctx.every_action:
+                grad_table[:c] += g_z.view(hi - lo, c, width).sum(0)
+            else:
+                grad_table.index_add_(0, actions[lo:hi].reshape(-1), g_z)
             torch.sum(g_z.view(hi - lo, c, width), 1, out=grad_state_term[lo:hi])
         grad_w_state = grad_state_term.t() @ state if need[3] else None
         if grad_state is not None:
             grad_state.addmm_(grad_state_term, w_state)
         return (grad_state, grad_targets, grad_table if need[2] else None, grad_w_state,
-                grad_out_w if need[4] else None, grad_out_b if need[5] else None, None, None, None)
+                grad_out_w if need[4] else None, grad_out_b if need[5] else None, None, None, None, None)
