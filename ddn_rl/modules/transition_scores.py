@@ -84,8 +84,8 @@ def transition_scores(world_model, table: torch.Tensor, state: torch.Tensor, act
 def _is_every_action(actions: torch.Tensor, table_rows: int) -> bool:
     """Whether every row of ``actions`` is ``0, 1, …, C - 1`` (the contrast over the whole vocabulary): then the
     first layer is a broadcast sum of the table and the state terms, with no gather (one pass, not two)."""
-    c = actions.shape[1]
-    if c > table_rows:
+    n, c = actions.shape
+    if n == 0 or c > table_rows:
         return False
     row = torch.arange(c, device=actions.device)
     return bool((actions[0] == row).all()) and (actions.stride(0) == 0 or bool((actions == row).all()))

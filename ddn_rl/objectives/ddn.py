@@ -395,17 +395,23 @@ class DDNLoss(LossModule):
 
     def _rollout(self, start: torch.Tensor, actions: torch.Tensor):
         """T's open-loop rollout from ``start [N, L]`` on integer ``actions [N, T]``: predictions per step."""
-        world_model, state, preds = self.ddn.forward_dynamics, start, []
+        world_model = self.ddn.forward_dynamics
         table = None
         if hasattr(world_model, "action_table") and not getattr(world_model, "learned_variance", True):
             # T's first layer split into its state and action halves (the action half a [A, H] table, no
             # [N, T, L_a] embeddings and a first layer half as wide); the same means up to fp32 rounding
             table = world_model.action_table(self.ddn.action_embedding.all_actions())
-        if table is not None:
-            for t in range(actions.shape[1]):
-                state = world_model.successors(table, state, actions[:, t : t + 1])[:, 0]
-                preds.append(GaussianPrediction(state, None))
-            return preds
+        if table is None:
+            return self._plain_rollout(start, actions)
+        state, preds = start, []
+        for t in range(actions.shape[1]):
+            state = world_model.successors(table, state, actions[:, t : t + 1])[:, 0]
+            preds.append(GaussianPrediction(state, None))
+        return preds
+
+    def _plain_rollout(self, start: torch.Tensor, actions: torch.Tensor):
+        """:meth:`_rollout` through T's own calls on the embedded actions (any T, a learned variance included)."""
+        world_model, state, preds = self.ddn.forward_dynamics, start, []
         embedded = self.ddn.embed(actions)
         for t in range(actions.shape[1]):
             pred = world_model(state, embedded[:, t])
@@ -464,7 +470,8 @@ class DDNLoss(LossModule):
         world_model = ddn.forward_dynamics
         table = world_model.action_table(ddn.action_embedding.all_actions()) if hasattr(world_model, "action_table") else None
         targets = targets.reshape(b * horizon, -1)
-        # T's usual form: the fused kernel with its written-out backward (same logits; ddn_rl/modules/transition_scores.py)
+        # T's usual form: the fused kernel with its written-out backward (the same logits up to fp32 rounding;
+        # ddn_rl/modules/transition_scores.py)
         logits = None if table is None else transition_scores(world_model, table, states, candidates, targets)
         if logits is None:
             logits = self._plain_transition_scores(table, states, candidates, targets)
