@@ -168,12 +168,16 @@ class CausalInfoGANSystem(PlanningSystem):
         return self.loss(batch)
 
     def loss(self, batch) -> TensorDict:
-        clips = self._features(window_clips(batch))
-        pairs = torch.cat([clips[:, :-1], clips[:, 1:]], -1)  # [B, T, 2D]: the consecutive pairs of each window
-        k = self.cfg["pairs_per_window"]
-        if 0 < k < pairs.shape[1]:  # a random subset of each window's pairs (a fresh draw every step)
-            pick = torch.rand(pairs.shape[:2], device=pairs.device).argsort(1)[:, :k]
-            pairs = torch.take_along_dim(pairs, pick[..., None], dim=1)
+        clips = window_clips(batch)  # [B, T + 1, D]
+        k, steps = self.cfg["pairs_per_window"], clips.shape[1] - 1
+        if 0 < k < steps:  # a random subset of each window's consecutive pairs (a fresh draw every step)
+            pick = torch.rand((clips.shape[0], steps), device=clips.device).argsort(1)[:, :k, None]
+            # only the picked clips are gathered and standardised (elementwise: the same values as all of them)
+            first, second = torch.take_along_dim(clips, pick, dim=1), torch.take_along_dim(clips, pick + 1, dim=1)
+            pairs = torch.cat([self._features(first), self._features(second)], -1)  # [B, k, 2D]
+        else:
+            clips = self._features(clips)
+            pairs = torch.cat([clips[:, :-1], clips[:, 1:]], -1)  # [B, T, 2D]: every consecutive pair
         real = pairs.reshape(-1, 2 * self.obs_dim)
         num = real.shape[0]
         s, s_next, o, o_next = self.generate_pairs(num, device=real.device)
