@@ -381,6 +381,33 @@ def test_causal_infogan_players_only_get_their_own_gradients():
     assert all(p.grad is not None for p in m.discriminator.parameters())
 
 
+@pytest.mark.parametrize("horizon", [1, 2, 4])
+@pytest.mark.parametrize("pairs", [1, 2, 0])
+def test_causal_infogan_real_pairs_are_consecutive_walkthrough_clips(horizon, pairs):
+    """The real pairs its discriminator sees: ``(clip j, clip j + 1)`` of ``[o_0, o'_0, ..., o'_{T-1}]``,
+    standardised, for ``pairs`` distinct steps ``j`` a window (0 or >= T: every step)."""
+    from ddn_rl.baselines.common import window_clips
+
+    data = FakeWindows(num=16, horizon=horizon)
+    m = CausalInfoGANSystem(data.obs_dim, data.num_actions, horizon, {**SMALL["causal_infogan"], "pairs_per_window": pairs})
+    m.fit(data)
+    seen = []
+    real_discriminator = m.discriminator.forward
+    m.discriminator.forward = lambda x: seen.append(x) or real_discriminator(x)
+    torch.manual_seed(3)
+    m.loss(data.td)
+    real = seen[0].reshape(16, -1, 2 * data.obs_dim)
+    clips = m.standardizer(window_clips(data.td))
+    every = torch.cat([clips[:, :-1], clips[:, 1:]], -1)  # [B, T, 2D]
+    k = pairs if 0 < pairs < horizon else horizon
+    assert real.shape[1] == k
+    for b in range(16):  # each real pair is one of the window's own consecutive pairs, k distinct ones
+        match = [int((every[b] == pair).all(-1).nonzero()[0]) for pair in real[b]]
+        assert len(set(match)) == k
+    if k == horizon:
+        assert torch.equal(real, every)
+
+
 @pytest.mark.parametrize("name", ("visual_ordering", "causal_infogan"))
 def test_walkthrough_only_systems_train_with_ordering_validation(name, tmp_path):
     # train_system validates them by ordering shuffled validation clips and selects on that

@@ -168,15 +168,17 @@ class CausalInfoGANSystem(PlanningSystem):
         return self.loss(batch)
 
     def loss(self, batch) -> TensorDict:
-        clips = window_clips(batch)  # [B, T + 1, D]
-        k, steps = self.cfg["pairs_per_window"], clips.shape[1] - 1
+        k, steps = self.cfg["pairs_per_window"], batch.shape[1]
         if 0 < k < steps:  # a random subset of each window's consecutive pairs (a fresh draw every step)
-            pick = torch.rand((clips.shape[0], steps), device=clips.device).argsort(1)[:, :k, None]
-            # only the picked clips are gathered and standardised (elementwise: the same values as all of them)
-            first, second = torch.take_along_dim(clips, pick, dim=1), torch.take_along_dim(clips, pick + 1, dim=1)
+            # pair j is (clip j, clip j + 1) of the walkthrough clips [o_0, o'_0, ..., o'_{T-1}]: only the picked
+            # clips are gathered and standardised (elementwise, so the same values as standardising all of them)
+            start, after = batch["observation"][:, :1], batch["next", "observation"]
+            pick = torch.rand((batch.shape[0], steps), device=after.device).argsort(1)[:, :k, None]
+            second = torch.take_along_dim(after, pick, dim=1)
+            first = torch.where(pick == 0, start, torch.take_along_dim(after, (pick - 1).clamp_(min=0), dim=1))
             pairs = torch.cat([self._features(first), self._features(second)], -1)  # [B, k, 2D]
         else:
-            clips = self._features(clips)
+            clips = self._features(window_clips(batch))
             pairs = torch.cat([clips[:, :-1], clips[:, 1:]], -1)  # [B, T, 2D]: every consecutive pair
         real = pairs.reshape(-1, 2 * self.obs_dim)
         num = real.shape[0]
