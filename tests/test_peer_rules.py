@@ -4,7 +4,8 @@ Each reference below restates, in plain Python loops, the evaluation rule of a p
 its code (PDPP ``inference.py`` ``accuracy2`` and ``uncertain.py``; SCHEMA ``metrics.py`` ``accuracy``,
 ``acc_iou``, ``mean_category_acc`` and the ``AverageMeter`` of its ``main.py`` loop; P3IV uses the
 same ``acc_iou``), or the data rule of a peer's loader (P3IV's CrossTask windows and split,
-``datasets/CrossTask_dataloader.py`` / ``CrossTask_main.py``). They are written for these tests, not
+``datasets/CrossTask_dataloader.py`` / ``CrossTask_main.py``; PDPP's ``dataloader/data_load_mlp.py``;
+SCHEMA's ``utils.parse_annotation`` and ``dataset/crosstask_dataloader.py``). They are written for these tests, not
 copied: slow, literal, one window at a time. The project's vectorised metrics must give the same numbers
 on small random data, and its presets the same windows on the vendored annotations.
 """
@@ -252,3 +253,92 @@ def test_p3iv_preset_windows_are_p3ivs_rule(crosstask, horizon):
         for part in ("train", "test"):
             assert hashlib.sha256(_lines(ref[part]).encode()).hexdigest() == P3IV_T3_DIGESTS[part], part
         assert (len(ref["train"]), len(ref["test"])) == (9153, 3923)
+
+
+# ---- PDPP's and SCHEMA's CrossTask data rules ---------------------------------------------------------------
+def _primary_tasks(release_dir: Path) -> set:
+    lines = (release_dir / "tasks_primary.txt").read_text().split("\n")
+    return {lines[i].strip() for i in range(0, len(lines), 6) if lines[i].strip()}
+
+
+def _annotation_rows(release_dir: Path, task: str, vid: str):
+    """The annotation file's rows in file order, as (step, start, end) strings; None without a file."""
+    path = release_dir / "annotations" / f"{task}_{vid}.csv"
+    if not path.exists():
+        return None
+    return [line.strip().split(",") for line in path.read_text().splitlines() if line.strip()]
+
+
+def _pdpp_crosstask_windows(release_dir: Path, lists: dict, horizon: int) -> dict:
+    """PDPP's windows (``dataloader/data_load_mlp.py``, crosstask branch), restated: its train list less its
+    test list, primary tasks only, each video's annotation rows in file order with floor(start) and
+    ceil(end); a video with fewer than T rows is padded in front with copies of its first row; then every
+    window ``legal_range[i:i+T]``. (Its feature-dependent skips cannot apply to stand-ins.)"""
+    primary = _primary_tasks(release_dir)
+    test = {(e["task"], e["vid"]) for e in lists["test"]}
+    parts = {"train": [(e["task"], e["vid"]) for e in lists["train"] if (e["task"], e["vid"]) not in test],
+             "test": [(e["task"], e["vid"]) for e in lists["test"]]}
+    out = {}
+    for part, videos in parts.items():
+        windows = []
+        for task, vid in videos:
+            rows = _annotation_rows(release_dir, task, vid)
+            if task not in primary or rows is None:
+                continue
+            legal = [(int(k), int(math.floor(float(a))), int(math.ceil(float(b)))) for k, a, b in rows]
+            while len(legal) < horizon:
+                legal.insert(0, legal[0])
+            for i in range(len(legal) - horizon + 1):
+                part_rows = legal[i:i + horizon]
+                windows.append((task, vid, tuple(k for k, _, _ in part_rows), tuple((a, b) for _, a, b in part_rows)))
+        out[part] = windows
+    return out
+
+
+def _schema_crosstask_windows(release_dir: Path, lists: dict, horizon: int) -> dict:
+    """SCHEMA's windows (``utils.parse_annotation`` + ``dataset/crosstask_dataloader.py``), restated: every
+    annotation file's rows in file order with ``int(np.round(float(·)))`` start and end, keyed by video;
+    for each video of the PlaTe list, every window ``video_anot[i:i+T]`` (no padding: a video with fewer
+    than T rows gives none). (Its feature-dependent drops cannot apply to stand-ins.)"""
+    annotation = {}
+    for path in sorted((release_dir / "annotations").glob("*.csv")):
+        task, vid = path.stem.split("_", 1)
+        rows = _annotation_rows(release_dir, task, vid)
+        annotation[vid] = (task, [(int(k), int(np.round(float(a))), int(np.round(float(b)))) for k, a, b in rows])
+    out = {}
+    for part in ("train", "test"):
+        windows = []
+        for entry in lists[part]:
+            task, anot = annotation[entry["vid"]]
+            for i in range(len(anot) - horizon + 1):
+                part_rows = anot[i:i + horizon]
+                windows.append((task, entry["vid"], tuple(k for k, _, _ in part_rows), tuple((a, b) for _, a, b in part_rows)))
+        out[part] = windows
+    return out
+
+
+@pytest.mark.parametrize("preset, horizon", [("pdpp", 3), ("pdpp", 4), ("schema", 3), ("schema", 4)])
+def test_pdpp_and_schema_preset_windows_are_the_peers_rule(preset, horizon):
+    """data=pdpp's and data=schema's windows (train + val, test) are those of PDPP's / SCHEMA's loader rule
+    on the vendored annotations and split lists, step for step and second for second (docs/data.md)."""
+    import json
+
+    from ddn_rl.data.annotations import load_crosstask
+    from ddn_rl.data.curation import describe_windows
+
+    release = load_crosstask()
+    release_dir = release.root / "crosstask_release"
+    split_file = {"pdpp": "pdpp.json", "schema": "plate.json"}[preset]
+    lists = json.loads((release.root / "splits" / split_file).read_text())
+    rule = _pdpp_crosstask_windows if preset == "pdpp" else _schema_crosstask_windows
+    ref = rule(release_dir, lists, horizon)
+    config = _data_preset(preset)
+    ours = {split: [(w["task"], w["video"], tuple(w["steps"]), tuple(map(tuple, w["seconds"])))
+                    for w in describe_windows(release, config, horizon, split)] for split in ("train", "val", "test")}
+    assert sorted(ours["train"] + ours["val"]) == sorted(ref["train"])
+    assert sorted(ours["test"]) == sorted(ref["test"])
+    val_videos = {w[:2] for w in ours["val"]}
+    assert val_videos and not val_videos & {w[:2] for w in ours["train"]}  # val is carved out of train by video
+    expected = {("pdpp", 3): (11024, 4619), ("pdpp", 4): (9336, 3929),  # the counts docs/data.md states
+                ("schema", 3): (12293, 2030), ("schema", 4): (10233, 1716)}[preset, horizon]
+    assert (len(ref["train"]), len(ref["test"])) == expected
