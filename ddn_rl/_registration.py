@@ -7,6 +7,15 @@ entry is added at once, otherwise a one-shot import hook adds it right after the
 imported (by ``from torchrl.data.datasets import load_dataset``, or by anything else). The entry is
 TorchRL's lazy form, the import string ``"ddn_rl.data.dataset:CrossTaskPlanning"``: the dataset module
 itself loads only when ``load_dataset("crosstask:<split>", ...)`` is called.
+
+Examples:
+    >>> import types
+    >>> added = []
+    >>> registry = types.SimpleNamespace(_DATASET_REGISTRY={}, register_dataset=lambda *entry: added.append(entry))
+    >>> register(registry); added
+    [('crosstask', 'ddn_rl.data.dataset:CrossTaskPlanning')]
+    >>> registry._DATASET_REGISTRY["crosstask"] = added[0][1]; register(registry); len(added)  # present: left alone
+    1
 """
 
 from __future__ import annotations

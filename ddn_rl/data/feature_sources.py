@@ -3,6 +3,19 @@ the S3D ``processed_data`` files, the stand-in renderer (v1) or its second versi
 
 It sits above :mod:`~ddn_rl.data.features` and the two renderers (which import ``features`` for the
 base class and the feature layout), so that ``features`` imports neither of them.
+
+Examples:
+    >>> from ddn_rl.data.annotations import load_crosstask
+    >>> from ddn_rl.data.curation import CurationConfig
+    >>> release = load_crosstask()
+    >>> type(make_feature_source(CurationConfig(), release)).__name__
+    'StandinFeatureSource'
+    >>> type(make_feature_source(CurationConfig(features="standin_v2"), release)).__name__
+    'StandinV2FeatureSource'
+    >>> make_feature_source(CurationConfig(features="real", features_root="/nonexistent"), release)
+    Traceback (most recent call last):
+    ...
+    ddn_rl.data.features.MissingFeaturesError: /nonexistent/crosstask_features: feature folder not found (expected <root>/crosstask_features/<vid>.npy)
 """
 
 from __future__ import annotations

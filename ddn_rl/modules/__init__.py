@@ -3,7 +3,14 @@ P (ConjugateDynamics), their TensorDict views (LatentWorldModel, ActionPrior) an
 DualDynamicsNetwork.
 
 ``WorldModel`` is the deprecated old name of :class:`LatentWorldModel` (it clashed with
-:class:`torchrl.modules.WorldModel`): it still resolves, with a ``DeprecationWarning``."""
+:class:`torchrl.modules.WorldModel`): it still resolves, with a ``DeprecationWarning``.
+
+Examples:
+    >>> from ddn_rl.modules import DDNConfig, DualDynamicsNetwork
+    >>> ddn = DualDynamicsNetwork(obs_dim=16, num_actions=5, config=DDNConfig(latent_dim=8, hidden_dim=8, prior_hidden=8))
+    >>> ddn.latent_dim, ddn.num_actions
+    (8, 5)
+"""
 
 from ddn_rl.modules.ddn import DDNConfig, DualDynamicsNetwork
 from ddn_rl.modules.dynamics import ConjugateDynamics, ForwardDynamics, GaussianPrediction

@@ -9,6 +9,11 @@
 - :class:`VariableHorizonPlanner`: any planning system with an unknown horizon (:mod:`ddn_rl.planners.horizon`).
 - :class:`LatentSearch`: the score and the ablation modes (``ddn``, ``no_t``, ``no_p``) they share.
 - :mod:`ddn_rl.planners.ordering`: the ordering solvers (exact and greedy).
+
+Examples:
+    >>> from ddn_rl.planners import MODES, PLANNERS
+    >>> sorted(PLANNERS), MODES
+    (['beam', 'queue'], ('ddn', 'no_t', 'no_p'))
 """
 
 from ddn_rl.planners.beam import BeamPlanner

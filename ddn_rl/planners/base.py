@@ -24,6 +24,15 @@ A planner keeps no per-call state: what one call computes travels in its return 
 tensordict, so one planner may plan from several threads at once (tests). Changes of torch's
 intra-op thread count for a search (:func:`intra_op_threads`) are counted across threads, and the
 setting is restored when the last concurrent search ends.
+
+Examples:
+    >>> import torch
+    >>> before = torch.get_num_threads()
+    >>> with intra_op_threads(1):
+    ...     torch.get_num_threads()
+    1
+    >>> torch.get_num_threads() == before
+    True
 """
 
 from __future__ import annotations

@@ -5,6 +5,12 @@ the ``optim`` section is :mod:`ddn_rl.training.optim`; checkpoints are in
 :mod:`ddn_rl.training.checkpoint` (``save_checkpoint``, ``load_checkpoint``, ``load_system``).
 Importing this package imports no torch: the names below load their module on first use (so the
 ``optim`` structured config registers with hydra without torch).
+
+Examples:
+    >>> from ddn_rl.training import resolve_optim
+    >>> optim = resolve_optim({"lr": 1e-3})  # the defaults filled in and checked
+    >>> optim["name"], optim["lr"], optim["scheduler"]["name"], optim["epochs"]
+    ('adam', 0.001, 'plateau', 200)
 """
 
 from __future__ import annotations
