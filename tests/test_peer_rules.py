@@ -342,3 +342,25 @@ def test_pdpp_and_schema_preset_windows_are_the_peers_rule(preset, horizon):
     expected = {("pdpp", 3): (11024, 4619), ("pdpp", 4): (9336, 3929),  # the counts docs/data.md states
                 ("schema", 3): (12293, 2030), ("schema", 4): (10233, 1716)}[preset, horizon]
     assert (len(ref["train"]), len(ref["test"])) == expected
+
+
+#: sha256 of the partition of the 133 CrossTask task steps into P3IV's 105 actions (its cls_step.json, as
+#: SCHEMA ships it: dataset/crosstask/crosstask_release/cls_step.json, blob of commit 44a2c7c), as the
+#: sorted lines "<task>_<step>,<task>_<step>,..." of the steps sharing one P3IV id; the file is not shipped.
+P3IV_ACTION_PARTITION_DIGEST = "0719a268226f67e3c043595bfbbdb46c228b3bd320502f5cd94e9daaf0b0ac4b"
+
+
+def test_the_105_actions_are_p3ivs_merge_of_the_133_steps():
+    """actions_105.json groups the 133 task steps exactly as P3IV's cls_step.json does (docs/data.md: P3IV's
+    105 ids are a one-to-one relabelling of ours), so data=p3iv's vocabulary is P3IV's up to the numbering."""
+    import json
+
+    from ddn_rl.data.annotations import load_crosstask
+
+    mapping = json.loads((load_crosstask().root / "actions_105.json").read_text())["map"]
+    groups = {}
+    for step, action in mapping.items():
+        groups.setdefault(action, []).append(step)
+    lines = sorted(",".join(sorted(g)) for g in groups.values())
+    assert len(mapping) == 133 and len(lines) == 105
+    assert hashlib.sha256("\n".join(lines).encode()).hexdigest() == P3IV_ACTION_PARTITION_DIGEST
