@@ -17,7 +17,7 @@ planning_systems: [random, retrieval, wltdo, uaaa, upn, diffusion, ddn_no_p, ddn
 walkthrough_systems: [random, retrieval, visual_ordering, causal_infogan, ddn_no_t, ddn_no_p, ddn_paper, ddn]
 
 # {system: {key: value}} merged into ddn_rl/conf/model/<system>.yaml
-model_overrides: {}
+model_overrides: null  # e.g. model_overrides={ddn: {plan_samples: 100}}; on top of a preset's: +model_overrides.ddn.plan_samples=100
 
 # the same optimisation for every trainable system (configs/optim/default.yaml, changed here) ...
 # (lr 1e-3, not the paper's 1e-4: with a 20-epoch budget every system measured was far from converged at
@@ -29,7 +29,7 @@ optim:
   val_batch_size: 1024
   save_last: best_and_final  # no resume here: last.pt only when it becomes best.pt or ends the run
 # ... and per-system changes: {system: {key: value}}
-optim_overrides: {}
+optim_overrides: null  # e.g. optim_overrides={diffusion: {val_every: 20}}
 
 batch_size: 256          # training windows per step
 eval_batch_size: 1024    # test windows per plan/order call

@@ -102,8 +102,9 @@ def model_config(cfg: DictConfig, name: str, seed: int, snapshot: Mapping | None
             merged["seed"] = int(seed)
         return merged
     from ddn_rl.pipeline import model_config as read_model_config
+    from ddn_rl.utils.config import config_mapping
 
-    merged = read_model_config(name, as_dict(cfg.model_overrides.get(name, None)) or {})
+    merged = read_model_config(name, config_mapping(cfg, "model_overrides", "{system: {key: value}}").get(name) or {})
     if name in SEEDED_SAMPLERS:
         merged["seed"] = int(seed)  # a different random stream per seed
     return merged
@@ -116,7 +117,10 @@ def model_configs(cfg: DictConfig, names) -> dict:
 
 def optim_config(cfg: DictConfig, name: str) -> dict:
     """The shared ``optim`` updated with ``optim_overrides.<name>``."""
-    return OmegaConf.to_container(OmegaConf.merge(cfg.optim, cfg.optim_overrides.get(name, None) or {}), resolve=True)
+    from ddn_rl.utils.config import config_mapping
+
+    overrides = config_mapping(cfg, "optim_overrides", "{system: {key: value}}").get(name) or {}
+    return OmegaConf.to_container(OmegaConf.merge(cfg.optim, overrides), resolve=True)
 
 
 #: what this process has loaded: the annotations, parsed once ({(dataset, annotations_root, split_root):

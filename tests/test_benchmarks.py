@@ -94,3 +94,14 @@ def test_compare_time_benchmark_smoke(tmp_path):
     assert result["complete"] and set(result["median_wall_s"]) == {"before", "after"}
     assert result["tables_identical_before_vs_after"] is True
     assert {"retrieval", "random"} == set(result["runs"]["after"][0]["per_system_s"])
+
+
+def test_system_steps_benchmark_smoke(tmp_path):
+    """This checkout against itself (HEAD) on synthetic windows: both versions timed, the same losses."""
+    out = tmp_path / "steps.json"
+    run("system_steps.py", "--toy", "--systems", "causal_infogan", "--steps", "1", "--rounds", "1",
+        "--baseline", "HEAD", "--out", str(out), tmp_path=tmp_path)
+    result = json.loads(out.read_text())
+    assert set(result["systems"]) == {"causal_infogan"}
+    for row in result["systems"].values():
+        assert row["losses_equal"] is True and row["new_step_s"] > 0 and row["baseline_step_s"] > 0

@@ -129,6 +129,18 @@ def test_presets_compose():
     assert len(quick.seeds) >= 3 and quick.optim.epochs < full.optim.epochs and quick.data.video_fraction < 1.0
 
 
+def test_per_system_overrides_compose_as_documented(recipe):
+    """``model_overrides={ddn: {...}}`` / ``optim_overrides={...}`` on the command line, and ``+model_overrides.<system>``
+    on top of a preset's own, reach the system's model and optimisation configs."""
+    cfg = compose("model_overrides={ddn: {prior_hidden: 64}}", "optim_overrides={diffusion: {val_every: 20}}")
+    assert recipe.model_config(cfg, "ddn", 0)["prior_hidden"] == 64
+    assert recipe.optim_config(cfg, "diffusion")["val_every"] == 20 and recipe.optim_config(cfg, "ddn")["val_every"] == cfg.optim.val_every
+    quick = compose("compare=quick", "+model_overrides.ddn.prior_hidden=64")
+    assert recipe.model_config(quick, "ddn", 0)["prior_hidden"] == 64 and recipe.model_config(quick, "diffusion", 0)["hidden_dim"] == 32
+    with pytest.raises(ValueError, match="model_overrides: expected a mapping"):
+        recipe.model_config(compose("model_overrides=3"), "ddn", 0)
+
+
 def test_a_system_in_the_wrong_table_is_refused(recipe, cache_root, tmp_path):
     cfg = compose("compare=smoke", f"data.cache_root={cache_root}", "planning_systems=[]", "walkthrough_systems=[wltdo]")
     with pytest.raises(ValueError, match="walkthrough_systems: 'wltdo'"):
