@@ -103,10 +103,9 @@ def write_result(result: dict, args, printed) -> dict:
                    "num_actions": args.num_actions, "threads": args.threads, "repeats": args.repeats,
                    "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
                    "cpu_count": os.cpu_count(), "load_average_1min": os.getloadavg()[0]})
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=1) + "\n")
-    os.replace(tmp, args.out)
+    from ddn_rl.utils.io import atomic_write_json
+
+    atomic_write_json(args.out, result, indent=1, sort_keys=False)
     print(json.dumps({k: result[k] for k in printed}, indent=1))
     return result
 

@@ -100,10 +100,9 @@ def main() -> None:
     full = [r for r in results if r["horizon"] == 3 and r["video_fraction"] == 1.0]
     if full:
         summary["full_t3_meets_targets"] = full[0]["curate_s"] < 120 and full[0]["peak_rss_mb"] < 2048
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_name(f".{args.out.name}.tmp")
-    tmp.write_text(json.dumps(summary, indent=2) + "\n")
-    os.replace(tmp, args.out)
+    from ddn_rl.utils.io import atomic_write_json
+
+    atomic_write_json(args.out, summary, indent=2, sort_keys=False)
     print(f"written {args.out}")
 
 

@@ -88,10 +88,9 @@ def main(argv=None):
                               run_dir, seed=args.seed, progress=False)
         system.load_state_dict(load_checkpoint(result.best_checkpoint)["model"])
         if args.save:
-            import shutil
+            from ddn_rl.training.resume import atomic_copy
 
-            os.makedirs(args.save, exist_ok=True)
-            shutil.copy(result.best_checkpoint, Path(args.save, f"{args.name}-{args.system}-{args.features}-T{args.horizon}-s{args.seed}.pt"))
+            atomic_copy(result.best_checkpoint, Path(args.save, f"{args.name}-{args.system}-{args.features}-T{args.horizon}-s{args.seed}.pt"))
     train_s = time.perf_counter() - t0
     system.eval()
     last = result.history[-1]
@@ -118,8 +117,9 @@ def main(argv=None):
         print(json.dumps({k: row[k] for k in ("name", "features", "horizon", "seed", "planner", "success_rate", "mean_accuracy", "miou",
                                               "first_step_accuracy", "last_step_accuracy", "best_epoch", "train_s")}), flush=True)
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    with open(args.out, "a") as fh:  # one line per planner, appended in one write
-        fh.write("".join(json.dumps(r) + "\n" for r in rows))
+    from ddn_rl.utils.io import append_lines
+
+    append_lines(args.out, [json.dumps(r) for r in rows])  # one line per planner; a torn tail of a killed run is cut
 
 
 if __name__ == "__main__":

@@ -62,8 +62,9 @@ def main(argv=None):
         rows.append(row)
         print(json.dumps(row), flush=True)
     if args.out:
-        with open(args.out, "a") as fh:
-            fh.write("".join(json.dumps(r) + "\n" for r in rows))
+        from ddn_rl.utils.io import append_lines
+
+        append_lines(args.out, [json.dumps(r) for r in rows])  # whole lines, a torn tail of a killed run cut
 
 
 if __name__ == "__main__":

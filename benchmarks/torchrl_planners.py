@@ -138,8 +138,9 @@ def main(argv=None):
               "horizon": T, "num_actions": ddn.num_actions, "settings": {k: v for k, v in vars(args).items() if k != "out"},
               "checkpoint_planner": checkpoint_planner, "rows": rows}
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(result, f, indent=1)
+        from ddn_rl.utils.io import atomic_write_json
+
+        atomic_write_json(args.out, result, indent=1, sort_keys=False)
     return result
 
 

@@ -171,10 +171,9 @@ def main(argv=None) -> dict:
         "platform": platform.platform(),
     }
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=2) + "\n")
-    os.replace(tmp, out)
+    from ddn_rl.utils.io import atomic_write_json
+
+    atomic_write_json(out, result, indent=2, sort_keys=False)
     print(json.dumps({k: result[k] for k in ("samples_per_s", "ratio_library_over_plain",
                                              "ratio_library_with_diagnostics_over_plain")}, indent=2))
     print(f"wrote {out}")

@@ -2,9 +2,10 @@
 
 A curated dataset is a folder ``<cache root>/crosstask/<features>-T<horizon>-<key>/`` whose ``key`` is
 a hash of every curation option, the horizon, the annotation release's content and the feature
-source's fingerprint. It is built in a temporary sibling folder; ``COMPLETE`` is written last and the
-folder is then renamed into place, so an interrupted build (even ``kill -9``) leaves nothing that a
-later run would load as complete. The cache root is, in order: the ``root`` argument, ``$DDN_RL_CACHE``,
+source's fingerprint. It is built in a temporary sibling folder; its files are flushed to disk
+(``fsync``), ``COMPLETE`` is written last and the folder is then renamed into place, so an interrupted
+build (even ``kill -9``, or a crash of the machine) leaves nothing that a later run would load as
+complete; the next build removes the temporary folders of processes that are gone. The cache root is, in order: the ``root`` argument, ``$DDN_RL_CACHE``,
 ``$XDG_CACHE_HOME/ddn_rl``, ``~/.cache/ddn_rl``.
 
 Integrity: just before ``COMPLETE``, the build writes ``manifest.json``: for every file of the entry its
@@ -41,7 +42,7 @@ import zlib
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
-from ..utils.io import atomic_write_json
+from ..utils.io import atomic_write_json, fsync_path
 
 logger = logging.getLogger(__name__)
 
@@ -118,6 +119,15 @@ def _remove_stale_builds(final: Path) -> None:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+def sync_tree(folder: Path) -> None:
+    """``fsync`` every file and folder under ``folder`` (the folders after their files)."""
+    for dirpath, _dirnames, filenames in os.walk(folder, topdown=False, followlinks=False):
+        for name in filenames:
+            if not os.path.islink(os.path.join(dirpath, name)):
+                fsync_path(os.path.join(dirpath, name))
+        fsync_path(dirpath)
+
+
 def build_atomically(final: Path, build: Callable[[Path], dict[str, Any]]) -> Path:
     """Run ``build(tmp_dir) -> meta`` and move ``tmp_dir`` to ``final`` with ``COMPLETE`` written last.
 
@@ -137,6 +147,7 @@ def build_atomically(final: Path, build: Callable[[Path], dict[str, Any]]) -> Pa
         meta["build_seconds"] = round(time.perf_counter() - t0, 3)
         atomic_write_json(tmp / META_FILE, meta)
         write_manifest(tmp)  # after every other file, before COMPLETE
+        sync_tree(tmp)  # every byte on disk before COMPLETE says so (a crash of the machine, not only a kill)
         atomic_write_json(tmp / COMPLETE_MARKER, {"key": final.name, "created": time.time()})
         try:
             os.rename(tmp, final)
@@ -146,6 +157,8 @@ def build_atomically(final: Path, build: Callable[[Path], dict[str, Any]]) -> Pa
                 shutil.rmtree(tmp, ignore_errors=True)
             else:
                 raise
+        else:
+            fsync_path(final.parent)  # the rename itself
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
