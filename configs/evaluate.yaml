@@ -39,5 +39,9 @@ hydra:
     - pkg://ddn_rl.conf
   run:
     dir: outputs/evaluate/${now:%Y-%m-%d_%H-%M-%S-%f}
+  callbacks:
+    run_dir:            # refuses a directory holding another run's results (it would overwrite them)
+      _target_: ddn_rl.training.rundir.RunDirCallback
+      resume_key: null
   job:
     chdir: true

@@ -123,3 +123,34 @@ def test_temporary_files_a_killed_run_left_are_removed_when_the_lock_is_taken(tm
     (tmp_path / LOCK_FILE).write_text(json.dumps({"pid": 2**22 + 12345, "host": __import__("socket").gethostname()}))
     claim_run_dir(tmp_path, CONFIG).release()  # a dead pid's lock: taken over, its temporary files removed
     assert not any(path.exists() for path in left)
+
+
+RESULT_RECIPES = ["evaluate", "compare", "closed_loop", "variable_horizon", "sweep_horizon", "policy_in_latent_env"]
+
+
+@pytest.mark.parametrize("recipe", RESULT_RECIPES)
+def test_recipes_that_write_results_refuse_a_directory_holding_another_runs(recipe, tmp_path, capsys):
+    """e.g. ``evaluate.py hydra.run.dir=<a training run>`` overwrote that run's .hydra/config.yaml (and so misread
+    its data) and would have overwritten its results.json."""
+    from ddn_rl.training.rundir import RunDirCallback
+    from hydra.utils import instantiate
+
+    run_dir = tmp_path / "train"
+    (run_dir / "checkpoints").mkdir(parents=True)
+    (run_dir / "results.json").write_text('{"val_metrics": {}}\n')
+    cfg = compose_recipe(recipe, f"hydra.run.dir={run_dir}", return_hydra_config=True)
+    callback = instantiate(cfg.hydra.callbacks.run_dir)
+    assert isinstance(callback, RunDirCallback) and callback.resume_key is None
+    with pytest.raises(SystemExit) as exit_:
+        callback.on_run_start(cfg)
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"error: {run_dir}: holds another run's files (results.json)" in err and "resume=" not in err
+    assert sorted(p.name for p in run_dir.iterdir()) == ["checkpoints", "results.json"]  # no lock, no run.json left
+    fresh = tmp_path / "fresh"  # a fresh directory is claimed, and released at the run's end
+    cfg = compose_recipe(recipe, f"hydra.run.dir={fresh}", return_hydra_config=True)
+    callback = instantiate(cfg.hydra.callbacks.run_dir)
+    callback.on_run_start(cfg)
+    assert (fresh / LOCK_FILE).is_file()
+    callback.on_run_end(None)
+    assert not (fresh / LOCK_FILE).exists()

@@ -11,6 +11,8 @@ seed 0 while the checkpoints were seed 1's). :func:`claim_run_dir` prevents both
   training outputs (``checkpoints/*.pt``, ``results.json``) is refused to every run except one that
   resumes from a checkpoint inside it with the same settings (``epochs``, ``resume``, ``device``,
   ``threads``, ``progress``, ``logger`` and ``data.cache_root`` may change).
+- A recipe that cannot resume (evaluate, compare, ...: ``RunDirCallback(resume_key=None)``) is refused
+  every directory that holds such outputs.
 - The temporary files of atomic writes a killed run left (``checkpoints/.last.pt.*.tmp`` ...) are
   removed once the lock is held.
 
@@ -190,13 +192,18 @@ def _inside(path: Path, folder: Path) -> bool:
     return True
 
 
-def check_owner(run_dir: str | os.PathLike, identity: Mapping[str, Any] | None, resume: str | os.PathLike | None) -> None:
-    """Refuse (:class:`RunDirError`) a directory holding another run's outputs (see the module doc)."""
+def check_owner(run_dir: str | os.PathLike, identity: Mapping[str, Any] | None, resume: str | os.PathLike | None,
+                resumable: bool = True) -> None:
+    """Refuse (:class:`RunDirError`) a directory holding another run's outputs (see the module doc);
+    ``resumable=False`` (a recipe that cannot resume, e.g. evaluate): refuse it whatever ``resume`` says."""
     run_dir = Path(run_dir)
     outputs = _outputs(run_dir)
     if not outputs:
         return
     hint = "leave hydra.run.dir at its default (a fresh directory per run)"
+    if not resumable:
+        raise RunDirError(f"{run_dir}: holds another run's files ({', '.join(outputs)}), which this run would overwrite; "
+                          f"pick another hydra.run.dir, or {hint}")
     if resume is None or not _inside(Path(resume), run_dir):
         raise RunDirError(f"{run_dir}: holds another run's files ({', '.join(outputs)}); {hint}, or resume={run_dir} "
                           "to continue that run")
@@ -213,14 +220,15 @@ def check_owner(run_dir: str | os.PathLike, identity: Mapping[str, Any] | None, 
 
 
 def claim_run_dir(run_dir: str | os.PathLike, config: Mapping[str, Any] | None = None,
-                  resume: str | os.PathLike | None = None) -> RunDirLock:
+                  resume: str | os.PathLike | None = None, resumable: bool = True) -> RunDirLock:
     """Lock ``run_dir`` for this process, check it holds no other run's outputs, record this run in
-    ``run.json``; return the lock (call ``release()`` when the run ends; a kill leaves a stale lock)."""
+    ``run.json``; return the lock (call ``release()`` when the run ends; a kill leaves a stale lock).
+    ``resumable=False``: a directory holding outputs is refused even to a resume (see :func:`check_owner`)."""
     run_dir = Path(run_dir)
     lock = acquire_lock(run_dir)
     try:
         identity = run_identity(config) if config is not None else None
-        check_owner(run_dir, identity, resume)
+        check_owner(run_dir, identity, resume, resumable)
         if lock.owned:  # temporary files of atomic writes a killed run left (its process is gone: we hold the lock)
             for tmp in [*run_dir.glob(".*.tmp"), *run_dir.glob("checkpoints/.*.tmp")]:
                 log.info("removing %s, left by a killed run", tmp)
@@ -246,10 +254,13 @@ class RunDirCallback(_HydraCallback):
     """Claims the hydra run directory in ``on_run_start``, before hydra writes ``.hydra/`` or the log.
 
     Under torchrun only rank 0 claims it (the ranks share an explicit ``hydra.run.dir``). A refusal is one
-    line on stderr and exit status 2, like the recipes' other bad inputs.
+    line on stderr and exit status 2, like the recipes' other bad inputs. ``resume_key=None`` (the recipes
+    that cannot resume: evaluate, compare ...): a directory holding another run's outputs is always refused,
+    so that e.g. ``evaluate.py hydra.run.dir=<a training run>`` cannot overwrite that run's
+    ``.hydra/config.yaml`` and ``results.json``.
     """
 
-    def __init__(self, resume_key: str = "resume"):
+    def __init__(self, resume_key: str | None = "resume"):
         self.resume_key = resume_key
         self.lock: RunDirLock | None = None
 
@@ -264,7 +275,7 @@ class RunDirCallback(_HydraCallback):
         except Exception as err:  # noqa: BLE001 - leave bad configs to the recipe's own checks
             log.debug("run dir not claimed before the run: %s", err)
             return
-        resume = task.get(self.resume_key)
+        resume = task.get(self.resume_key) if self.resume_key else None
         if resume not in (None, ""):
             resume = Path(str(resume)).expanduser().absolute()
             if resume.is_dir():
@@ -272,7 +283,7 @@ class RunDirCallback(_HydraCallback):
         else:
             resume = None
         try:
-            self.lock = claim_run_dir(run_dir, task, resume=resume)
+            self.lock = claim_run_dir(run_dir, task, resume=resume, resumable=self.resume_key is not None)
         except RunDirError as err:
             # a hydra callback runs before the recipe's one-line error wrapper: the same line, the same exit code
             sys.stderr.write(f"error: {err}\n")
