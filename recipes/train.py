@@ -68,8 +68,10 @@ def make_resume_path(resume):
     if resume in (None, ""):
         return None
     path = Path(hydra.utils.to_absolute_path(str(resume)))
-    if path.is_dir():
-        path = path / "checkpoints" / "last.pt"
+    if path.is_dir():  # a run directory: its last.pt, or its best.pt when last.pt is damaged
+        from ddn_rl.training.resume import resume_checkpoint
+
+        path = resume_checkpoint(path / "checkpoints")
     if not path.is_file():
         raise FileNotFoundError(f"resume: no checkpoint at {path}")
     return path

@@ -186,3 +186,28 @@ def test_selection_is_checked_before_the_first_epoch(tmp_path):
     result = train_system(system, train, val, {**OPTIM, "epochs": 1, "selection": ["-loss_world_model"]}, tmp_path / "b",
                           progress=False)
     assert result.best_epoch == 1
+
+
+def test_a_run_whose_last_checkpoint_is_damaged_resumes_from_its_best_and_ends_the_same(tmp_path, caplog):
+    from ddn_rl.training.resume import resume_checkpoint
+
+    optim = {**OPTIM, "epochs": 4, "selection": ["loss"]}  # the highest loss: an early epoch is the best
+    system, train, val = make_run()
+    reference = train_system(system, train, val, optim, tmp_path / "ref", progress=False, seed=3)
+    system, train, val = make_run()
+    run = train_system(system, train, val, optim, tmp_path / "run", progress=False, seed=3)
+    folder = tmp_path / "run" / "checkpoints"
+    assert resume_checkpoint(folder) == folder / "last.pt"  # an intact last.pt is the one
+    assert run.best_epoch < 4
+    data = (folder / "last.pt").read_bytes()
+    (folder / "last.pt").write_bytes(data[: len(data) // 2])  # e.g. a torn copy of the run directory
+    picked = resume_checkpoint(folder)
+    assert picked == folder / "best.pt" and f"resuming from {picked} (epoch {run.best_epoch})" in caplog.text
+    system, train, val = make_run(seed=9)
+    resumed = train_system(system, train, val, optim, tmp_path / "run", progress=False, seed=3, resume=picked)
+    assert [r["epoch"] for r in resumed.history] == [1, 2, 3, 4] and resumed.best_epoch == reference.best_epoch
+    for a, b in zip(load_checkpoint(reference.last_checkpoint)["model"].values(), load_checkpoint(folder / "last.pt")["model"].values()):
+        assert torch.equal(a, b)
+    (folder / "best.pt").write_bytes(b"")  # neither loads: last.pt, whose load names what is wrong with it
+    (folder / "last.pt").write_bytes(b"junk")
+    assert resume_checkpoint(folder) == folder / "last.pt"

@@ -9,7 +9,9 @@ copy of the selected epoch's, and everything a killed run needs to continue as i
 - :func:`resume_from`: weights, optimiser, scheduler, each rank's RNG and sampler state and the
   selection state from a checkpoint, after :func:`~ddn_rl.training.checkpoint.check_compatible`;
 - :func:`restore_best`: ``best.pt`` made to hold the best epoch the resumed checkpoint records (a run
-  killed between writing ``last.pt`` and copying it to ``best.pt`` left the previous best there).
+  killed between writing ``last.pt`` and copying it to ``best.pt`` left the previous best there);
+- :func:`resume_checkpoint`: which file of a run's ``checkpoints/`` a resume of the run starts from:
+  ``last.pt``, or ``best.pt`` when ``last.pt`` is missing or damaged.
 
 Examples:
     >>> import tempfile
@@ -34,7 +36,8 @@ from ddn_rl.training.checkpoint import CheckpointError, check_compatible, datase
 from ddn_rl.training.seeding import capture_rng_state, restore_rng_state
 from ddn_rl.utils.io import atomic_save
 
-__all__ = ["RunCheckpoints", "RunState", "atomic_copy", "rank_state", "restore_best", "restore_rank_state", "resume_from"]
+__all__ = ["RunCheckpoints", "RunState", "atomic_copy", "rank_state", "restore_best", "restore_rank_state", "resume_checkpoint",
+           "resume_from"]
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +94,33 @@ def restore_rank_state(state: dict, generator, data) -> None:
 def atomic_copy(src: Path, dst: Path) -> None:
     """Copy ``src`` over ``dst`` atomically (a kill leaves the old ``dst`` or the new one)."""
     atomic_save(dst, lambda tmp: shutil.copyfile(src, tmp))
+
+
+def resume_checkpoint(folder: str | Path) -> Path:
+    """The checkpoint a resume of the run whose checkpoints are in ``folder`` starts from.
+
+    ``last.pt`` when it loads (checksums verified). When it is missing or damaged (it is written
+    atomically and synced, so only a damaged disk or a torn copy leaves it so) and ``best.pt`` is a
+    complete training checkpoint (it holds the optimiser state), ``best.pt``, with a warning: the run then
+    repeats the epochs after the best one, from that epoch's RNG and sampler states. Otherwise
+    ``last.pt``, whose load then says what is wrong with it.
+    """
+    folder = Path(folder)
+    last, best = folder / "last.pt", folder / "best.pt"
+    try:
+        load_checkpoint(last)
+        return last
+    except (CheckpointError, FileNotFoundError) as err:
+        problem = err
+    try:
+        payload = load_checkpoint(best)
+    except (CheckpointError, FileNotFoundError):
+        return last
+    if payload.get("optimizer") is None:
+        return last
+    log.warning("%s; resuming from %s (epoch %d) instead: the epochs after it are trained again", problem, best,
+                int(payload["epoch"]) + 1)
+    return best
 
 
 def resume_from(resume, system, optimizer, scheduler, generator, train_data, cfg, seed: int, paths: RunCheckpoints) -> RunState:
