@@ -19,6 +19,40 @@ from typing import Any, Mapping
 from omegaconf import OmegaConf
 
 
+def known_systems(config_dir: Path | None = None) -> list[str]:
+    """The systems with a model config: the stems of ``ddn_rl/conf/model/*.yaml`` (or ``<config_dir>/model/``)."""
+    from ddn_rl.conf import model_config_path
+
+    folder = model_config_path("x").parent if config_dir is None else Path(config_dir) / "model"
+    return sorted(p.stem for p in folder.glob("*.yaml"))
+
+
+def check_system_names(names, key: str, config_dir: Path | None = None) -> list[str]:
+    """``names`` as a list, refused (a ``ValueError`` naming ``key``) when empty, repeated, or naming a system
+    without a model config.
+
+    Examples:
+        >>> check_system_names(["ddn", "retrieval"], "systems")
+        ['ddn', 'retrieval']
+        >>> check_system_names(["ddn", "dnn"], "systems")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: systems: 'dnn' is not a system (a model config ddn_rl/conf/model/<name>.yaml); known: ['causal_infogan', ...]
+    """
+    if OmegaConf.is_list(names):
+        names = OmegaConf.to_container(names, resolve=True)
+    if isinstance(names, str) or not isinstance(names, (list, tuple)):
+        raise ValueError(f"{key}: expected a list of system names, got {names!r}")
+    names = list(names)
+    known = known_systems(config_dir)
+    for name in names:
+        if not isinstance(name, str) or name not in known:
+            raise ValueError(f"{key}: {name!r} is not a system (a model config ddn_rl/conf/model/<name>.yaml); known: {known}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"{key}: lists a system twice: {names}")
+    return names
+
+
 def model_config(name: str, overrides: Mapping[str, Any] | None = None, config_dir: Path | None = None) -> dict:
     """The packaged ``ddn_rl/conf/model/<name>.yaml`` (or ``<config_dir>/model/<name>.yaml``) without its
     ``name`` key, merged with ``overrides``."""
@@ -26,7 +60,7 @@ def model_config(name: str, overrides: Mapping[str, Any] | None = None, config_d
 
     path = model_config_path(name) if config_dir is None else Path(config_dir) / "model" / f"{name}.yaml"
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no model config for system {name!r}")
+        raise FileNotFoundError(f"{path}: no model config for system {name!r} (known: {known_systems(config_dir)})")
     base = OmegaConf.to_container(OmegaConf.load(path), resolve=True) or {}
     if base.pop("name", name) != name:
         raise ValueError(f"{path}: its name: does not match the file name {name!r}")

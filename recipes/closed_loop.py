@@ -42,6 +42,7 @@ install_help()  # --help lists only this recipe's config groups (configs/hydra/h
 
 warnings.filterwarnings("ignore", message=".*inherits from WeightUpdaterBase is deprecated.*", category=DeprecationWarning)
 log = logging.getLogger("closed_loop")
+CONFIG_FILE = Path(__file__).resolve().parents[1] / "configs" / "closed_loop.yaml"
 
 #: the table's columns: closed-loop metrics, then the open-loop success and the gain
 COLUMNS = ("step_accuracy", "success_rate", "open_loop_success_rate", "success_gain")
@@ -50,13 +51,26 @@ LABELS = {"step_accuracy": "closed step acc", "success_rate": "closed SR", "open
 
 
 def check_options(cfg: DictConfig) -> tuple[list[int], list[int], list[str], dict]:
-    """Horizons, seeds, systems and checkpoints, with a clear error naming the key for each bad one."""
+    """Top-level keys, horizons, seeds, systems, sizes, confidence and checkpoints, with a clear error naming the
+    key for each bad one (before any data are curated or any system trained)."""
+    from ddn_rl.pipeline import check_system_names
+    from ddn_rl.utils.recipe import check_recipe_config
+
+    check_recipe_config(cfg, CONFIG_FILE)
     horizons, seeds, systems = list(cfg.horizons), list(cfg.seeds), list(cfg.systems)
     for key, values in (("horizons", horizons), ("seeds", seeds)):
         if not values or any(isinstance(v, bool) or not isinstance(v, int) or v < (1 if key == "horizons" else 0) for v in values):
             raise ValueError(f"{key}: expected a non-empty list of integers, got {values}")
     if not systems:
         raise ValueError("systems: empty; list at least one planning system")
+    check_system_names(systems, "systems")
+    for key in ("batch_size", "eval_batch_size", "n_resamples"):
+        if isinstance(cfg[key], bool) or not isinstance(cfg[key], int) or cfg[key] < 1:
+            raise ValueError(f"{key}: must be an integer >= 1, got {cfg[key]!r}")
+    if cfg.num_threads is not None and (isinstance(cfg.num_threads, bool) or not isinstance(cfg.num_threads, int) or cfg.num_threads < 1):
+        raise ValueError(f"num_threads: must be null or an integer >= 1, got {cfg.num_threads!r}")
+    if isinstance(cfg.confidence, bool) or not isinstance(cfg.confidence, (int, float)) or not 0.0 < float(cfg.confidence) < 1.0:
+        raise ValueError(f"confidence: must be a number in (0, 1), got {cfg.confidence!r}")
     from ddn_rl.planners.replanning import RECURRENT_STATE
 
     if cfg.recurrent_state not in RECURRENT_STATE:
@@ -167,11 +181,14 @@ def run(cfg: DictConfig) -> Path:
 
     import torch
 
+    from ddn_rl.training.rundir import check_owner
+
     horizons, seeds, systems, checkpoints = check_options(cfg)
     device = make_device(cfg.device)
     if cfg.num_threads:
         torch.set_num_threads(int(cfg.num_threads))
     run_dir = Path(os.getcwd())  # hydra.job.chdir: the run directory
+    check_owner(run_dir, None, None, resumable=False)  # another run's results.json is never overwritten
     root = cfg.data.get("cache_root")
     root = hydra.utils.to_absolute_path(root) if root else None
     optim = OmegaConf.to_container(cfg.optim, resolve=True)

@@ -63,6 +63,7 @@ install_help()  # --help lists only this recipe's config groups (configs/hydra/h
 warnings.filterwarnings("ignore", message=".*inherits from WeightUpdaterBase is deprecated", category=DeprecationWarning)
 
 log = logging.getLogger("compare")
+CONFIG_FILE = Path(__file__).resolve().parents[1] / "configs" / "compare.yaml"
 
 PLANNING_METRICS = ("success_rate", "mean_accuracy", "miou")
 UNCERTAINTY_METRICS = ("mode_precision", "mode_recall", "kl", "nll", "kl/pdpp", "nll/pdpp")
@@ -442,15 +443,31 @@ def log_tables(logger, run_dir: Path, *tables, title: str) -> None:
 
 
 def comparison_plan(cfg: DictConfig) -> tuple[list[str], list[str], list[str], list[int], list[int]]:
-    """The planning and walkthrough rows, every system once, the horizons and the seeds (refused when empty)."""
-    planning = list(cfg.planning_systems)
-    walkthrough = list(cfg.walkthrough_systems)
+    """The planning and walkthrough rows, every system once, the horizons and the seeds (refused when empty), after
+    the top-level keys and the sizes and confidence that are only used once every job has run (each refused naming its key)."""
+    from ddn_rl.pipeline import check_system_names
+    from ddn_rl.utils.recipe import check_recipe_config
+
+    check_recipe_config(cfg, CONFIG_FILE)
+    planning = check_system_names(cfg.planning_systems, "planning_systems")
+    walkthrough = check_system_names(cfg.walkthrough_systems, "walkthrough_systems")
     systems = list(dict.fromkeys(planning + walkthrough))
+    for key, least in (("horizons", 1), ("seeds", 0)):
+        if any(isinstance(v, bool) or not isinstance(v, int) or v < least for v in cfg[key]):
+            raise ValueError(f"{key}: expected a list of integers >= {least}, got {list(cfg[key])}")
     horizons, seeds = [int(h) for h in cfg.horizons], [int(s) for s in cfg.seeds]
     if not systems:
         raise ValueError("planning_systems and walkthrough_systems are both empty: nothing to compare")
     if not horizons or not seeds:
         raise ValueError("horizons and seeds must each list at least one value")
+    for key in ("batch_size", "eval_batch_size", "n_resamples"):
+        if isinstance(cfg[key], bool) or not isinstance(cfg[key], int) or cfg[key] < 1:
+            raise ValueError(f"{key}: must be an integer >= 1, got {cfg[key]!r}")
+    if cfg.num_threads is not None and (isinstance(cfg.num_threads, bool) or not isinstance(cfg.num_threads, int) or cfg.num_threads < 1):
+        raise ValueError(f"num_threads: must be null or an integer >= 1, got {cfg.num_threads!r}")
+    if isinstance(cfg.confidence, bool) or not isinstance(cfg.confidence, (int, float)) or not 0.0 < float(cfg.confidence) < 1.0:
+        raise ValueError(f"confidence: must be a number in (0, 1), got {cfg.confidence!r}")
+    worker_count(cfg, 1)  # a bad workers value fails now, not after the data are curated
     return planning, walkthrough, systems, horizons, seeds
 
 
@@ -574,11 +591,14 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
     from ddn_rl.utils.jobs import run_jobs
     from ddn_rl.utils.recipe import make_device
 
+    from ddn_rl.training.rundir import check_owner
+
     run_dir = Path(run_dir)
+    planning, walkthrough, systems, horizons, seeds = comparison_plan(cfg)
+    check_owner(run_dir, None, None, resumable=False)  # another run's results.json is never overwritten
     run_dir.mkdir(parents=True, exist_ok=True)
     if cfg.num_threads:
         torch.set_num_threads(int(cfg.num_threads))
-    planning, walkthrough, systems, horizons, seeds = comparison_plan(cfg)
     make_device(cfg.device)  # fails early on a bad device
     snapshot = model_configs(cfg, systems)  # fails early on a missing config
     logger = make_logger(cfg.logger, run_dir, "compare", config={**as_dict(cfg), "model_configs": snapshot})

@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import time
 import warnings
+from pathlib import Path
 
 import hydra
 from omegaconf import DictConfig
@@ -27,6 +28,7 @@ install_help()  # --help lists only this recipe's config groups (configs/hydra/h
 
 warnings.filterwarnings("ignore", message=".*inherits from WeightUpdaterBase is deprecated.*", category=DeprecationWarning)
 log = logging.getLogger("curate")
+CONFIG_FILE = Path(__file__).resolve().parents[1] / "configs" / "curate.yaml"
 
 
 def make_dataset(cfg: DictConfig):
@@ -42,7 +44,9 @@ def make_dataset(cfg: DictConfig):
 
 def run(cfg: DictConfig) -> None:
     from ddn_rl.data.curation import format_report
+    from ddn_rl.utils.recipe import check_recipe_config
 
+    check_recipe_config(cfg, CONFIG_FILE)  # a +typo= key, count_only=maybe
     t0 = time.perf_counter()
     if cfg.get("count_only", False):
         from ddn_rl.data.curation import NON_CURATION_KEYS, CurationConfig, count_windows

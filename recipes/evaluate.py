@@ -37,6 +37,7 @@ install_help()  # --help lists only this recipe's config groups (configs/hydra/h
 
 warnings.filterwarnings("ignore", message=".*inherits from WeightUpdaterBase is deprecated.*", category=DeprecationWarning)
 log = logging.getLogger("evaluate")
+CONFIG_FILE = Path(__file__).resolve().parents[1] / "configs" / "evaluate.yaml"
 
 HEADLINE = ("success_rate", "mean_accuracy", "miou")
 #: example plans printed (the logger's table holds ``examples`` of them)
@@ -161,7 +162,10 @@ def describe_checkpoint(checkpoint: Path, payload, searched: bool) -> dict:
 
 
 def check_options(cfg: DictConfig) -> None:
-    """The evaluation's own options (split, sizes, seed, confidence), before anything is loaded."""
+    """The evaluation's own options (top-level keys, split, sizes, seed, confidence, interval), before anything is loaded."""
+    from ddn_rl.utils.recipe import check_recipe_config
+
+    check_recipe_config(cfg, CONFIG_FILE)
     if cfg.split not in ("test", "val"):
         raise ValueError(f"split: {cfg.split!r} is not one of ['test', 'val']")
     for key, low in (("batch_size", 1), ("bootstrap_resamples", 1), ("examples", 0), ("seed", 0)):
@@ -173,6 +177,11 @@ def check_options(cfg: DictConfig) -> None:
         raise ValueError(f"confidence: must be in (0, 1), got {cfg.confidence}")
     if cfg.get("plan_weights", "auto") not in ("auto", "softmax", "uniform"):
         raise ValueError(f"plan_weights: {cfg.plan_weights!r} is not one of ['auto', 'softmax', 'uniform']")
+    if cfg.get("interval", "videos") not in ("videos", "windows"):  # checked again where the intervals are drawn
+        raise ValueError(f"interval: {cfg.interval!r} is not one of 'videos', 'windows'")
+    miou_batch = cfg.get("miou_batch_size", 32)
+    if miou_batch is not None and (isinstance(miou_batch, bool) or not isinstance(miou_batch, int) or miou_batch < 1):
+        raise ValueError(f"miou_batch_size: must be null or an integer >= 1, got {miou_batch!r}")
 
 
 def load_for_evaluation(cfg: DictConfig, device):
@@ -294,11 +303,13 @@ def run(cfg: DictConfig) -> Path:
     from ddn_rl.data.curation import describe_protocol
     from ddn_rl.evaluation.evaluate import collect_plans, evaluate_planning, evaluate_uncertainty, evaluate_walkthrough
     from ddn_rl.evaluation.report import describe_evaluation, write_predictions, write_results
+    from ddn_rl.training.rundir import check_owner
     from ddn_rl.utils.recipe import make_device
 
     check_options(cfg)
     device = make_device(cfg.device)
     run_dir = Path(os.getcwd())
+    check_owner(run_dir, None, None, resumable=False)  # another run's results.json or checkpoints are never overwritten
     checkpoint, system, data, described = load_for_evaluation(cfg, device)
 
     t0 = time.perf_counter()

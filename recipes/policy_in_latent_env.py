@@ -35,6 +35,7 @@ install_help()  # --help lists only this recipe's config groups (configs/hydra/h
 warnings.filterwarnings("ignore", message=".*inherits from WeightUpdaterBase is deprecated.*", category=DeprecationWarning)
 warnings.filterwarnings("ignore", message="No target network updater has been associated")
 log = logging.getLogger("policy_in_latent_env")
+CONFIG_FILE = Path(__file__).resolve().parents[1] / "configs" / "policy_in_latent_env.yaml"
 
 
 # ---- factories ----------------------------------------------------------------------------------------
@@ -201,8 +202,13 @@ def run(cfg: DictConfig) -> Path:
     from ddn_rl.training.seeding import seed_everything
     from ddn_rl.utils.io import atomic_write_json
 
+    from ddn_rl.training.rundir import check_owner
+    from ddn_rl.utils.recipe import check_recipe_config
+
+    check_recipe_config(cfg, CONFIG_FILE)
     t_start = time.perf_counter()
     run_dir = Path(os.getcwd())
+    check_owner(run_dir, None, None, resumable=False)  # another run's results.json is never overwritten
     if cfg.threads is not None:
         torch.set_num_threads(int(cfg.threads))
     for key in ("reset_source", "reward"):

@@ -33,6 +33,7 @@ install_help()  # --help lists only this recipe's config groups (configs/hydra/h
 
 warnings.filterwarnings("ignore", message=".*inherits from WeightUpdaterBase is deprecated.*", category=DeprecationWarning)
 log = logging.getLogger("sweep_horizon")
+CONFIG_FILE = Path(__file__).resolve().parents[1] / "configs" / "sweep_horizon.yaml"
 
 METRICS = ("success_rate", "mean_accuracy", "miou")
 UNCERTAINTY_METRICS = ("mode_precision", "mode_recall", "kl", "nll", "kl/pdpp", "nll/pdpp")
@@ -46,16 +47,23 @@ def run(cfg: DictConfig) -> Path:
     from ddn_rl.evaluation.report import describe_evaluation, evaluation_note, metrics_table, plain, write_results
     from ddn_rl.training.logging import close_logger, log_scalars, make_logger
     from ddn_rl.utils.io import atomic_write_text
-    from ddn_rl.utils.recipe import make_device
+    from ddn_rl.pipeline import check_system_names
+    from ddn_rl.training.rundir import check_owner
+    from ddn_rl.utils.recipe import check_recipe_config, make_device
 
+    check_recipe_config(cfg, CONFIG_FILE)
+    if any(isinstance(h, bool) or not isinstance(h, int) for h in cfg.horizons):
+        raise ValueError(f"horizons: must be a non-empty list of integers >= 1, got {list(cfg.horizons)}")
     horizons = [int(h) for h in cfg.horizons]
     if not horizons or min(horizons) < 1:
         raise ValueError(f"horizons: must be a non-empty list of integers >= 1, got {list(cfg.horizons)}")
     systems = list(cfg.systems)
     if not systems:
         raise ValueError("systems: empty")
+    check_system_names(systems, "systems")
     device = make_device(cfg.device)
     run_dir = Path(os.getcwd())
+    check_owner(run_dir, None, None, resumable=False)  # another run's results.json is never overwritten
     root = cfg.data.get("cache_root")
     root = hydra.utils.to_absolute_path(root) if root else None
     checkpoints = config_mapping(cfg, "checkpoints", "{system: {T: path}}")

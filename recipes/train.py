@@ -36,6 +36,7 @@ install_help()  # --help lists only this recipe's config groups (configs/hydra/h
 
 warnings.filterwarnings("ignore", message=".*inherits from WeightUpdaterBase is deprecated.*", category=DeprecationWarning)
 log = logging.getLogger("train")
+CONFIG_FILE = Path(__file__).resolve().parents[1] / "configs" / "train.yaml"
 
 
 # ---- factories -------------------------------------------------------------------------------------
@@ -51,13 +52,16 @@ def set_threads(threads) -> None:
 
 
 def check_options(cfg: DictConfig) -> dict:
-    """The top-level integers and the resolved ``optim`` section, refused (naming the key) before the data."""
+    """The top-level keys, integers and the resolved ``optim`` section, refused (naming the key) before the data.
+    ``epochs=0`` is refused too: it would train nothing and write a results.json without a checkpoint."""
     from ddn_rl.training.optim import resolve_optim
     from ddn_rl.utils.config import ConfigError
+    from ddn_rl.utils.recipe import check_recipe_config
 
-    for key in ("seed", "batch_size", "epochs"):
-        if isinstance(cfg[key], bool) or not isinstance(cfg[key], int) or cfg[key] < (1 if key == "batch_size" else 0):
-            raise ValueError(f"{key}: expected an integer >= {1 if key == 'batch_size' else 0}, got {cfg[key]!r}")
+    check_recipe_config(cfg, CONFIG_FILE)
+    for key, least in (("seed", 0), ("batch_size", 1), ("epochs", 1)):
+        if isinstance(cfg[key], bool) or not isinstance(cfg[key], int) or cfg[key] < least:
+            raise ValueError(f"{key}: expected an integer >= {least}, got {cfg[key]!r}")
     optim = resolve_optim(cfg.optim)
     if optim["epochs"] != cfg.epochs:
         raise ConfigError(f"optim.epochs: {optim['epochs']} differs from epochs={cfg.epochs}; set epochs= (train.yaml's key) alone")

@@ -34,6 +34,7 @@ gets ``tables.md`` and ``results.json`` (last, atomically).
 from __future__ import annotations
 
 import logging
+import math
 import os
 import time
 import warnings
@@ -63,6 +64,7 @@ RULE_LABELS = {"known": "known T (reference)", "likelihood": "likelihood", "like
                "learned_stop": "learned stop (Σ log P + log p(stop))", "length_head": "length head"}
 #: the options of each head's fit (ddn_rl/training/length_heads.py)
 HEAD_OPTIONS = ("epochs", "lr", "batch_size", "hidden")
+CONFIG_FILE = Path(__file__).resolve().parents[1] / "configs" / "variable_horizon.yaml"
 
 
 def _integer(cfg: DictConfig, key: str, low: int) -> int:
@@ -74,8 +76,11 @@ def _integer(cfg: DictConfig, key: str, low: int) -> int:
 
 def check_options(cfg: DictConfig) -> dict:
     """The recipe's options, each bad one refused with a line naming its key; returns them checked."""
+    from ddn_rl.pipeline import check_system_names
     from ddn_rl.planners.horizon import PlanningInputError, parse_rule
+    from ddn_rl.utils.recipe import check_recipe_config
 
+    check_recipe_config(cfg, CONFIG_FILE)
     t_min, t_max = _integer(cfg, "t_min", 1), _integer(cfg, "t_max", 1)
     if t_min > t_max:
         raise ValueError(f"t_min: {t_min} is greater than t_max {t_max}; the lengths are t_min … t_max")
@@ -95,9 +100,15 @@ def check_options(cfg: DictConfig) -> dict:
         unknown = sorted(set(options) - set(HEAD_OPTIONS))
         if unknown:
             raise ValueError(f"{head}: unknown keys {unknown}; expected {list(HEAD_OPTIONS)}")
+        for key, value in options.items():  # checked again where the head is fitted, after the systems are trained
+            if key == "lr" and not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{head}.lr: must be a finite number > 0, got {value!r}")
+            if key != "lr" and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+                raise ValueError(f"{head}.{key}: must be an integer >= 1, got {value!r}")
     systems = list(cfg.systems or [])
     if not systems or len(set(systems)) != len(systems):
         raise ValueError(f"systems: expected a non-empty list of distinct system names, got {systems}")
+    check_system_names(systems, "systems")
     rules = config_mapping(cfg, "rules", "{system: [rule, ...]}")  # the rules of systems not listed are not used
     for name, listed in rules.items():
         if not isinstance(listed, list):
@@ -349,7 +360,8 @@ def run(cfg: DictConfig) -> Path:
     from ddn_rl.evaluation.report import describe_evaluation, evaluation_note, write_results
     from ddn_rl.evaluation.variable_horizon import KNOWN, choose_plans, collect_length_candidates, evaluate_mixed_lengths, length_diagnostics
     from ddn_rl.planners.horizon import length_log_prior
-    from ddn_rl.utils.config import build_config
+    from ddn_rl.training.rundir import check_owner
+    from ddn_rl.utils.config import ConfigError, build_config
     from ddn_rl.utils.io import atomic_write_text
     from ddn_rl.utils.recipe import make_device
 
@@ -359,10 +371,16 @@ def run(cfg: DictConfig) -> Path:
     if cfg.num_threads:
         torch.set_num_threads(int(cfg.num_threads))
     run_dir = Path(os.getcwd())  # hydra.job.chdir: the run directory
+    check_owner(run_dir, None, None, resumable=False)  # another run's results.json is never overwritten
     for name in opts["systems"]:
         model_config(cfg, name)  # a missing or bad model config fails before any data are curated
     t_start = time.perf_counter()
-    splits = {t: load_splits(cfg, t, ("train", "val", "test")) for t in lengths}
+    splits = {}
+    for t in lengths:
+        try:
+            splits[t] = load_splits(cfg, t, ("train", "val", "test"))
+        except ConfigError as err:  # e.g. no video of the split is that long: say which option asked for the length
+            raise ConfigError(f"t_min/t_max: the lengths {lengths[0]}…{lengths[-1]} need {t}-step windows in every split: {err}") from None
     feature_source = splits[lengths[0]]["test"].feature_source
     train_counts = {t: int(splits[t]["train"].num_windows) for t in lengths}
     log_prior = length_log_prior(train_counts, lengths)

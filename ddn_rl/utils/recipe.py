@@ -1,6 +1,24 @@
-"""The device a recipe runs on: ``auto``, or a checked ``cpu`` / ``cuda`` / ``cuda:<i>``.
+"""What every recipe checks first: its top-level keys and their types, and the device it runs on.
+
+:func:`check_recipe_config` refuses a top-level key the recipe's YAML lacks (hydra adds one when told
+``+key=value``, as its own error suggests for a typo: the run would silently ignore it) and a value whose
+type is not that of the YAML's default (``count_only=maybe``, ``horizons=3``). :func:`make_device` turns
+``auto``, ``cpu``, ``cuda`` or ``cuda:<i>`` into a checked device.
 
 Examples:
+    >>> import os, tempfile
+    >>> from omegaconf import OmegaConf
+    >>> path = os.path.join(tempfile.mkdtemp(), "toy.yaml")
+    >>> OmegaConf.save({"defaults": [{"data": "default"}, "_self_"], "horizon": 3, "progress": True}, path)
+    >>> check_recipe_config(OmegaConf.create({"horizon": 4, "progress": False, "data": {}}), path)
+    >>> check_recipe_config(OmegaConf.create({"horizn": 4, "horizon": 3, "progress": True}), path)
+    Traceback (most recent call last):
+    ...
+    ddn_rl.utils.config.ConfigError: horizn: unknown key of toy.yaml (added with +horizn=?); known keys are ['data', 'horizon', 'progress']
+    >>> check_recipe_config(OmegaConf.create({"horizon": 3, "progress": "maybe"}), path)
+    Traceback (most recent call last):
+    ...
+    ddn_rl.utils.config.ConfigError: progress: expected true or false, got 'maybe'
     >>> make_device("cpu")
     device(type='cpu')
     >>> make_device("tpu")
@@ -11,7 +29,66 @@ Examples:
 
 from __future__ import annotations
 
-__all__ = ["make_device"]
+import os
+from pathlib import Path
+from typing import Any
+
+__all__ = ["check_recipe_config", "make_device"]
+
+
+def _recipe_keys(config_file: Path) -> tuple[set[str], dict[str, Any]]:
+    """The top-level keys a recipe's YAML defines (its own keys and its defaults list's groups), and their defaults."""
+    from omegaconf import OmegaConf
+
+    raw = OmegaConf.to_container(OmegaConf.load(config_file), resolve=False)
+    groups = set()
+    for entry in raw.pop("defaults", None) or []:
+        if isinstance(entry, dict):
+            for key in entry:
+                group = str(key).removeprefix("override ").strip().split("/")[0]
+                if group != "hydra":
+                    groups.add(group)
+    raw.pop("hydra", None)
+    return groups | set(raw), {k: v for k, v in raw.items() if k not in groups}
+
+
+def _type_problem(value: Any, default: Any) -> str | None:
+    """Why ``value`` cannot stand where the YAML has ``default`` (None: it can; null is always left to the recipe)."""
+    if value is None or default is None:
+        return None
+    if isinstance(default, bool):
+        return None if isinstance(value, bool) else "expected true or false"
+    if isinstance(default, int):
+        return None if isinstance(value, int) and not isinstance(value, bool) else "expected an integer"
+    if isinstance(default, float):
+        return None if isinstance(value, (int, float)) and not isinstance(value, bool) else "expected a number"
+    if isinstance(default, list):
+        return None if isinstance(value, (list, tuple)) else "expected a list"
+    if isinstance(default, dict):
+        return None if isinstance(value, dict) else "expected a mapping"
+    return None  # strings: each recipe checks its choices
+
+
+def check_recipe_config(cfg, config_file: str | os.PathLike) -> None:
+    """Refuse (:class:`~ddn_rl.utils.config.ConfigError`, naming the key) a top-level key of ``cfg`` that the
+    recipe's YAML ``config_file`` does not define, and a value whose type is not that of the YAML's default
+    (booleans, integers, numbers, lists and mappings are checked; null is left to the recipe)."""
+    from omegaconf import DictConfig, OmegaConf
+
+    from ddn_rl.utils.config import ConfigError
+
+    config_file = Path(config_file)
+    known, defaults = _recipe_keys(config_file)
+    values = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+    values.pop("hydra", None)
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ConfigError(f"{unknown[0]}: unknown key of {config_file.name} (added with +{unknown[0]}=?); "
+                          f"known keys are {sorted(known)}")
+    for key, default in defaults.items():
+        problem = _type_problem(values.get(key), default)
+        if problem:
+            raise ConfigError(f"{key}: {problem}, got {values[key]!r}")
 
 
 def make_device(name):
