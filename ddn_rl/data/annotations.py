@@ -392,6 +392,8 @@ def load_crosstask(root: str | Path | None = None) -> CrossTaskRelease:
     root = VENDORED_ROOT if root is None else Path(root).expanduser().resolve()
     rel = _release_dir(root)
     tasks = parse_tasks(rel / "tasks_primary.txt")
+    if not tasks:
+        raise AnnotationError(f"{rel / 'tasks_primary.txt'}: no tasks (expected blocks of 5 lines: id, name, url, #steps, steps)")
     related_path = rel / "tasks_related.txt"
     related = parse_tasks(related_path) if related_path.is_file() else {}
     listed = parse_video_list(rel / "videos.csv") if (rel / "videos.csv").is_file() else []

@@ -114,10 +114,13 @@ def parse_coin_database(path: str | Path):
     path = Path(path)
     data = _load_json(path, "COIN annotation file")
     if not isinstance(data, dict) or not isinstance(data.get("database"), dict):
-        got = f"keys {sorted(data)[:5]}" if isinstance(data, dict) else type(data).__name__
+        if isinstance(data, dict) and "database" in data:
+            got = f"a {type(data['database']).__name__} under \"database\""
+        else:
+            got = f"keys {sorted(data)[:5]}" if isinstance(data, dict) else type(data).__name__
         raise AnnotationError(f"{path}: expected {{\"database\": {{<video id>: {{...}}}}}} (COIN's layout), got {got}")
     rows: list[tuple[str, str, list[tuple[int, float, float, str]]]] = []
-    classes: dict[str, str] = {}
+    classes: dict[str, tuple[str, str]] = {}  # task -> (name, first video)
     subsets: dict[tuple[str, str], str] = {}
     labels: dict[int, tuple[str, str]] = {}  # step id -> (label, first video)
     owner: dict[int, tuple[str, str]] = {}  # step id -> (task, first video)
@@ -132,8 +135,11 @@ def parse_coin_database(path: str | Path):
         name = entry.get("class", task)
         if not isinstance(name, str) or not name:
             raise AnnotationError(f"{where}.class: expected the task's name, got {name!r}")
-        if classes.setdefault(task, name) != name:
-            raise AnnotationError(f"{where}.class: {name!r}, but task {task} is {classes[task]!r} in another video")
+        first_name, first_vid = classes.setdefault(task, (name, vid))
+        if first_name != name:
+            missing = [w for w, e in ((vid, entry), (first_vid, data["database"][first_vid])) if "class" not in e]
+            hint = f" (no 'class' key in video {missing[0]!r}: the task's id stands for its name)" if missing else ""
+            raise AnnotationError(f"{where}.class: {name!r}, but task {task} is {first_name!r} in video {first_vid!r}{hint}")
         subset = entry.get("subset")
         if not isinstance(subset, str) or subset not in SUBSETS:
             raise AnnotationError(f"{where}.subset: {subset!r} is not one of {', '.join(map(repr, SUBSETS))}")
@@ -179,7 +185,7 @@ def parse_coin_database(path: str | Path):
     for step, (task, _) in sorted(owner.items()):
         steps_of[task].append(step)
     order = sorted(steps_of, key=int)
-    tasks = {t: Task(t, classes[t], tuple(labels[s][0] for s in steps_of[t])) for t in order}
+    tasks = {t: Task(t, classes[t][0], tuple(labels[s][0] for s in steps_of[t])) for t in order}
     position = {s: (t, k) for t in order for k, s in enumerate(steps_of[t], start=1)}
     action_map = {f"{t}_{k}": s - 1 for s, (t, k) in position.items()}
     rank = {t: i for i, t in enumerate(order)}

@@ -888,6 +888,7 @@ def _write_trajectories(storages, plans, counts, release: CrossTaskRelease, conf
     ordered = [(split, plan) for split in SPLITS if split in storages for plan in plans[split]]
     offsets = {split: 0 for split in SPLITS}
     starts = {split: [] for split in SPLITS}
+    past_end = []  # (video, seconds of features, the first step start at or after them)
     with single_threaded_blas():
         results = map(job, (plan.video for _, plan in ordered))
         for (split, plan), (obs, frames, clipped, beyond) in zip(ordered, results):
@@ -896,10 +897,28 @@ def _write_trajectories(storages, plans, counts, release: CrossTaskRelease, conf
             _write_rows(storages[split], offset, plan, rows, obs, frames, vocab, task_index[plan.video.task], config.segment_order)
             starts[split].extend(offset + i for i in plan.window_starts(horizon))
             _count_video(counts[split][plan.video.task], plan, rows, clipped, beyond, horizon)
+            if beyond:
+                n_sec = source.num_seconds(plan.video)  # the video just read (its file is still open)
+                late = [seg.start for seg in plan.video.segments if seg.start >= n_sec]
+                if late:
+                    past_end.append((plan.video, n_sec, min(late)))
             offsets[split] += plan.rows
             bar.update(1)
     bar.close()
+    if past_end:
+        _warn_steps_past_features(source, past_end)
     return starts
+
+
+def _warn_steps_past_features(source: FeatureSource, past_end: list) -> None:
+    """One warning naming the feature files of videos with a whole step after their last feature second
+    (a file cut short, or another video's): those steps are observed at the video's last second."""
+    where = getattr(source, "path", None)
+    examples = "; ".join(f"{where(v) if where else v.vid}: {n} s of features, a step starts at {t:g} s"
+                         for v, n, t in past_end[:3])
+    logger.warning("%d video(s) have steps that start after their features end (%s%s); those steps are observed at the "
+                   "video's last second (counted in the report as segments_beyond_features): check these feature files",
+                   len(past_end), examples, "; ..." if len(past_end) > 3 else "")
 
 
 def _write_rows(td, offset: int, plan, rows: np.ndarray, obs, frames, vocab: Vocabulary, task: int, segment_order: str) -> None:

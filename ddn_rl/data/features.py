@@ -59,6 +59,27 @@ class MissingFeaturesError(FeatureError, FileNotFoundError):
     """A video has no feature file."""
 
 
+def _why_unreadable(path: Path, err: Exception) -> str:
+    """Why ``np.load`` refused a ``.npy`` file, in words: empty, cut short (its header's shape needs more bytes
+    than the file holds), or numpy's own message."""
+    size = path.stat().st_size
+    if size == 0:
+        return "empty file (0 bytes)"
+    try:
+        with open(path, "rb") as fh:
+            version = np.lib.format.read_magic(fh)
+            read_header = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}[version]
+            shape, _, dtype = read_header(fh)
+            offset = fh.tell()
+    except Exception:  # noqa: BLE001 - no readable header: numpy's message says why
+        return " ".join(str(err).split())[:200]
+    needed = offset + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    if not dtype.hasobject and size < needed:
+        return (f"truncated: its header says shape {tuple(shape)} {dtype} ({needed:,} bytes with the header), "
+                f"the file holds {size:,} bytes")
+    return " ".join(str(err).split())[:200]
+
+
 class FeatureSource(abc.ABC):
     """Per-second features of annotated videos. ``name`` is ``'real'``, ``'standin'`` or ``'standin_v2'``."""
 
@@ -123,8 +144,7 @@ class NpyFeatureSource(FeatureSource):
         try:
             arr = np.load(path, mmap_mode="r", allow_pickle=False)
         except Exception as err:  # noqa: BLE001 - OSError, ValueError, EOFError (empty or cut file), a bad header
-            why = "empty file (0 bytes)" if path.stat().st_size == 0 else " ".join(str(err).split())[:200]
-            raise FeatureError(f"{path}: not a readable .npy array: {why}") from None
+            raise FeatureError(f"{path}: not a readable .npy array: {_why_unreadable(path, err)}") from None
         if arr.ndim != 2 or arr.shape[1] != FEATURE_DIM:
             raise FeatureError(f"{path}: shape {tuple(arr.shape)}, expected (seconds, {FEATURE_DIM})")
         if arr.dtype != np.float32:

@@ -161,6 +161,12 @@ class S3DFeatureSource(FeatureSource):
             raise FeatureError(f"{path}: {FRAMES_KEY} has dtype {arr.dtype}, expected floats")
         if arr.shape[0] == 0:
             raise FeatureError(f"{path}: {FRAMES_KEY} has no rows")
+        if arr.dtype.itemsize > 4:  # float64: a finite value past float32's range would become inf when cast
+            big = np.abs(arr) > np.finfo(np.float32).max
+            if big.any():
+                rows = np.flatnonzero(big.any(axis=1))[:10].tolist()
+                raise FeatureError(f"{path}: {FRAMES_KEY} holds values beyond float32's range (|x| > 3.4e38) "
+                                   f"in second(s) {rows}")
         arr = np.ascontiguousarray(arr, dtype=np.float32)
         self._open = (str(path), arr)
         return arr
