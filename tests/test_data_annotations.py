@@ -91,3 +91,13 @@ def test_malformed_video_list_row_names_the_file_and_line(tmp_path):
     videos.write_text(videos.read_text() + "not-a-task,abc\n")
     with pytest.raises(AnnotationError, match=f"{videos}:3"):
         load_crosstask(root)
+
+
+@pytest.mark.parametrize("text", ["", "\n\n  \n"])
+def test_an_empty_task_file_says_it_lists_no_tasks(tmp_path, text):
+    root = write_toy_release(tmp_path / "r", num_tasks=1, videos_per_task=1)
+    tasks = root / "crosstask_release" / "tasks_primary.txt"
+    tasks.write_text(text)  # was: "annotation for unknown task 10001", naming an annotation file
+    with pytest.raises(AnnotationError, match="no tasks") as err:
+        load_crosstask(root)
+    assert str(err.value).startswith(f"{tasks}: ")

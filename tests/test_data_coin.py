@@ -257,3 +257,22 @@ def test_p3ivs_own_split_pickles_and_the_coin_p3iv_preset(coin_root, tmp_path, m
         with pytest.raises(AnnotationError, match=r"test_split.pickle: " + message):
             load_coin(coin_root, split_root=lists).split_lists("p3iv")
     assert not marker.exists()
+
+
+def test_a_missing_class_names_both_videos(coin_root):
+    path = coin_root / "COIN.json"
+    data = json.loads(path.read_text())
+    first, second = [vid for vid, e in data["database"].items() if e["recipe_type"] == data["database"][next(iter(data["database"]))]["recipe_type"]][:2]
+    del data["database"][first]["class"]  # the task's id stands for its name there, its class elsewhere
+    path.write_text(json.dumps(data))
+    with pytest.raises(AnnotationError, match=rf"database\['{second}'\]\.class: .* in video '{first}' \(no 'class' key in video '{first}'"):
+        load_coin(coin_root)
+
+
+@pytest.mark.parametrize("database, says", [([], 'got a list under "database"'), ("x", 'got a str under "database"')])
+def test_a_database_that_is_not_an_object_says_what_it_holds(coin_root, database, says):
+    path = coin_root / "COIN.json"
+    path.write_text(json.dumps({"database": database}))
+    with pytest.raises(AnnotationError, match=says) as err:
+        load_coin(coin_root)
+    assert str(err.value).startswith(f"{path}: ")

@@ -161,3 +161,32 @@ def test_standin_renders_every_real_annotation_task():
     for video in release.videos[::400]:
         x = source.read(video, np.array([0, source.num_seconds(video) - 1]))
         assert x.shape == (2, 3200) and np.isfinite(x).all()
+
+
+@pytest.mark.parametrize("keep", [0.5, 0.99])
+def test_a_cut_npy_file_says_its_header_wants_more_bytes(tmp_path, keep):
+    path = _write(tmp_path, np.ones((12, 3200), np.float32))
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * keep)])
+    with pytest.raises(FeatureError, match=r"truncated: its header says shape \(12, 3200\) float32 \(153,728 bytes with the header\), "
+                                           rf"the file holds {int(len(data) * keep):,} bytes") as err:
+        NpyFeatureSource(tmp_path).num_seconds(VIDEO)
+    assert str(err.value).startswith(f"{path}: not a readable .npy array")
+
+
+def test_features_that_end_before_a_step_starts_are_a_warning_naming_the_file(tmp_path, caplog):
+    from ddn_rl.data.curation import CurationConfig
+    from ddn_rl.data.dataset import CrossTaskPlanning
+    from ddn_rl.data.toy import write_toy_features, write_toy_release
+
+    root = write_toy_release(tmp_path / "release", num_tasks=2, videos_per_task=3, seed=0)
+    write_toy_features(tmp_path / "features", load_crosstask(root))
+    short = sorted((tmp_path / "features" / "crosstask_features").glob("*.npy"))[0]
+    np.save(short, np.load(short)[:2].copy())  # 2 seconds left of a video annotated for longer
+    config = CurationConfig(annotations_root=str(root), split="random", vocabulary=133, features="real",
+                            features_root=str(tmp_path / "features"))
+    with caplog.at_level("WARNING", logger="ddn_rl.data.curation"):
+        data = CrossTaskPlanning("train", horizon=3, config=config, root=tmp_path / "cache")
+    (warning,) = [r.getMessage() for r in caplog.records if "start after their features end" in r.getMessage()]
+    assert warning.startswith("1 video(s) have steps") and f"{short}: 2 s of features, a step starts at" in warning
+    assert data.num_windows > 0  # still curated (clamped, as documented): the warning loses nothing

@@ -163,3 +163,13 @@ def test_nan_rows_missing_files_and_seconds_out_of_range(tmp_path):
         source.num_seconds(other)
     with pytest.raises(MissingFeaturesError, match="S3D feature folder not found"):
         S3DFeatureSource(tmp_path / "nowhere")
+
+
+def test_float64_values_beyond_float32_are_refused_not_turned_into_inf(tmp_path):
+    folder = tmp_path / "processed_data"
+    folder.mkdir()
+    frames = np.zeros((9, 16), np.float64)
+    frames[4, 3] = 1e300  # finite in float64, inf once cast to float32
+    np.save(folder / "7_a_b-c.npy", {"frames_features": frames}, allow_pickle=True)
+    with pytest.raises(FeatureError, match=r"7_a_b-c\.npy: frames_features holds values beyond float32's range .* second\(s\) \[4\]"):
+        S3DFeatureSource(tmp_path, dim=16).num_seconds(VIDEO)
