@@ -162,6 +162,67 @@ def test_hydra_refuses_values_of_the_wrong_type_while_composing(override, key):
     assert f"full_key: {key}" in str(err.value.__cause__)
 
 
+#: what each recipe checks before any data are curated or any system trained: (recipe, its checking step)
+CHECKS = {"train": lambda m, cfg: m.check_options(cfg), "evaluate": lambda m, cfg: m.check_options(cfg),
+          "curate": lambda m, cfg: m.run(cfg), "compare": lambda m, cfg: m.comparison_plan(cfg),
+          "closed_loop": lambda m, cfg: m.check_options(cfg), "variable_horizon": lambda m, cfg: m.check_options(cfg)}
+
+
+@pytest.mark.parametrize(
+    "recipe, overrides, match",
+    [
+        # a key hydra added because its own error said "use +epoch=3": it used to be ignored silently
+        ("train", ["+epoch=3"], r"^epoch: unknown key of train\.yaml \(added with \+epoch=\?\); known keys are \[.*'epochs'"),
+        ("evaluate", ["+chekpoint=a.pt"], r"^chekpoint: unknown key of evaluate\.yaml"),
+        ("curate", ["+horizn=4"], r"^horizn: unknown key of curate\.yaml"),
+        ("compare", ["compare=smoke", "+seedz=[1]"], r"^seedz: unknown key of compare\.yaml"),
+        ("closed_loop", ["closed_loop=smoke", "+sytems=[ddn]"], r"^sytems: unknown key of closed_loop\.yaml"),
+        ("variable_horizon", ["variable_horizon=smoke", "+t_mx=4"], r"^t_mx: unknown key of variable_horizon\.yaml"),
+        # values of the wrong type for the YAML's default (were truthy strings, TypeErrors or int() tracebacks)
+        ("curate", ["count_only=maybe"], r"^count_only: expected true or false, got 'maybe'"),
+        ("evaluate", ["walkthrough=maybe"], r"^walkthrough: expected true or false"),
+        ("train", ["horizon=abc"], r"^horizon: expected an integer, got 'abc'"),
+        ("compare", ["compare=smoke", "horizons=3"], r"^horizons: expected a list, got 3"),
+        ("compare", ["compare=smoke", "horizons=[abc]"], r"^horizons: expected a list of integers >= 1, got \['abc'\]"),
+        # out of range, refused before the work (were: after the data, after a job, or after planning)
+        ("train", ["epochs=0"], r"^epochs: expected an integer >= 1, got 0"),
+        ("evaluate", ["interval=bogus"], r"^interval: 'bogus' is not one of"),
+        ("evaluate", ["miou_batch_size=0"], r"^miou_batch_size: must be null or an integer >= 1, got 0"),
+        ("compare", ["compare=smoke", "confidence=2"], r"^confidence: must be a number in \(0, 1\), got 2"),
+        ("compare", ["compare=smoke", "n_resamples=0"], r"^n_resamples: must be an integer >= 1, got 0"),
+        ("compare", ["compare=smoke", "workers=0"], r"^workers: must be an integer >= 1"),
+        ("closed_loop", ["closed_loop=smoke", "confidence=5"], r"^confidence: must be a number in \(0, 1\), got 5"),
+        ("closed_loop", ["closed_loop=smoke", "eval_batch_size=0"], r"^eval_batch_size: must be an integer >= 1"),
+        ("variable_horizon", ["variable_horizon=smoke", "stop_head.epochs=0"], r"^stop_head\.epochs: must be an integer >= 1, got 0"),
+        ("variable_horizon", ["variable_horizon=smoke", "length_head.lr=-1"], r"^length_head\.lr: must be a finite number > 0"),
+        # an unknown system names the key and the known systems (was: FileNotFoundError of a yaml path)
+        ("compare", ["compare=smoke", "planning_systems=[random,dnn]"], r"^planning_systems: 'dnn' is not a system .*known: \[.*'ddn'"),
+        ("closed_loop", ["closed_loop=smoke", "systems=[dnn]"], r"^systems: 'dnn' is not a system"),
+        ("variable_horizon", ["variable_horizon=smoke", "systems=[dnn]"], r"^systems: 'dnn' is not a system"),
+    ],
+)
+def test_recipes_refuse_unknown_keys_wrong_types_and_bad_values_before_any_work(recipe, overrides, match, tmp_path, monkeypatch):
+    from recipe_modules import loaded_recipe
+
+    monkeypatch.chdir(tmp_path)
+    with loaded_recipe(recipe) as module:
+        cfg = compose_recipe(recipe, f"data.cache_root={tmp_path / 'cache'}", *overrides)
+        with pytest.raises(ValueError, match=match) as err:
+            CHECKS[recipe](module, cfg)
+    one_line(err.value)
+    assert not (tmp_path / "cache").exists()  # refused before any data were curated
+
+
+def test_every_recipe_config_passes_its_own_check():
+    from ddn_rl.utils.recipe import check_recipe_config
+
+    for name, presets in (("train", ["model=retrieval", "data=coin"]), ("evaluate", []), ("curate", []), ("compare", ["compare=quick"]),
+                          ("closed_loop", ["closed_loop=quick"]), ("variable_horizon", ["variable_horizon=quick"]),
+                          ("sweep_horizon", []), ("policy_in_latent_env", [])):
+        for preset in [None, *presets]:
+            check_recipe_config(compose_recipe(name, *([preset] if preset else [])), ROOT / "configs" / f"{name}.yaml")
+
+
 @pytest.mark.slow  # needs the recipe-trained run (a subprocess)
 @pytest.mark.parametrize(
     "overrides, match",
@@ -280,3 +341,20 @@ def test_the_evaluate_wrapper_exits_2_with_one_line(trained, tmp_path):
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=ROOT)
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert proc.returncode == 2 and len(lines) == 1 and "notes.pt: cannot be read" in lines[0], proc.stderr[-2000:]
+
+
+@pytest.mark.slow  # needs the recipe-trained run (a subprocess) and an evaluate subprocess
+def test_evaluate_into_a_training_run_directory_loses_none_of_its_files(trained, tmp_path):
+    run_dir, cache = trained
+    target = tmp_path / "run"
+    shutil.copytree(run_dir, target)
+    before = {p.relative_to(target): p.read_bytes() for p in target.rglob("*") if p.is_file()}
+    cmd = [sys.executable, str(ROOT / "recipes" / "evaluate.py"), f"checkpoint={run_dir}", "logger=none", "walkthrough=false",
+           "bootstrap_resamples=20", f"data.cache_root={cache}", f"hydra.run.dir={target}"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=ROOT)
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2 and lines == [f"error: {target}: holds another run's files (checkpoints/best.pt, checkpoints/last.pt, "
+                                              "results.json), which this run would overwrite; pick another hydra.run.dir, or leave "
+                                              "hydra.run.dir at its default (a fresh directory per run)"], proc.stderr[-2000:]
+    # hydra's .hydra/config.yaml of the training run (what data_from_run reads) and its results.json are untouched
+    assert {p.relative_to(target): p.read_bytes() for p in target.rglob("*") if p.is_file()} == before

@@ -154,3 +154,22 @@ def test_recipes_that_write_results_refuse_a_directory_holding_another_runs(reci
     assert (fresh / LOCK_FILE).is_file()
     callback.on_run_end(None)
     assert not (fresh / LOCK_FILE).exists()
+
+
+@pytest.mark.parametrize("name, overrides", [
+    ("evaluate", ["checkpoint=a.pt"]), ("compare", ["compare=smoke"]), ("closed_loop", ["closed_loop=smoke", "num_threads=null"]),
+    ("variable_horizon", ["variable_horizon=smoke", "num_threads=null"]), ("sweep_horizon", []),
+])
+@pytest.mark.parametrize("held", ["results.json", "checkpoints/best.pt"])
+def test_a_recipe_run_in_process_refuses_a_directory_holding_results(tmp_path, monkeypatch, name, overrides, held):
+    """In-process runs and -m sweep jobs, which the hydra callback does not see, are refused in ``run()``."""
+    from recipe_modules import loaded_recipe
+
+    (tmp_path / held).parent.mkdir(parents=True, exist_ok=True)
+    (tmp_path / held).write_text("an earlier run's")
+    monkeypatch.chdir(tmp_path)
+    with loaded_recipe(name) as module:
+        cfg = compose_recipe(name, f"data.cache_root={tmp_path / 'cache'}", *overrides)
+        with pytest.raises(RunDirError, match=rf"^{re.escape(str(tmp_path))}: holds another run's files \({re.escape(held)}\), which this run would overwrite"):
+            module.run_comparison(cfg, tmp_path) if name == "compare" else module.run(cfg)
+    assert (tmp_path / held).read_text() == "an earlier run's" and not (tmp_path / "cache").exists()

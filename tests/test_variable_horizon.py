@@ -259,6 +259,21 @@ def test_presets_compose_and_bad_options_name_the_key(recipe):
             recipe.check_options(changed(**values))
 
 
+def test_a_length_no_split_holds_names_t_min_and_t_max(recipe, tmp_path, monkeypatch):
+    """The split that lacks the length is curation's to find; the message says which option asked for it."""
+    from ddn_rl.utils.config import ConfigError
+
+    def load_splits(cfg, t, splits):
+        if t == 4:
+            raise ConfigError("split 'val' has no 4-step windows with these options")
+        return {}
+
+    monkeypatch.setattr(recipe, "load_splits", load_splits)
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ConfigError, match=r"^t_min/t_max: the lengths 3…4 need 4-step windows in every split: split 'val' has no 4-step"):
+        recipe.run(compose("variable_horizon=smoke", "systems=[retrieval]", "num_threads=null"))
+
+
 def test_a_rule_the_system_cannot_use_fails_before_the_long_passes(recipe):
     no_t = build_system("ddn_no_t", 6, 5, 3, SMALL_DDN)
     prior = length_log_prior({2: 3, 3: 1}, [2, 3])
