@@ -175,7 +175,7 @@ def _first(db):
         (lambda db: _first(db)["annotation"][0].update(label="another name"), r"step \d+ is '[^']+' here and '[^']+' in video"),
         (lambda db: _first(db).update(recipe_type=_first(db)["recipe_type"] + 1000, **{"class": "Other"}),
          r"belongs to task \d+ .*COIN's steps are task-specific"),
-        (lambda db: _first(db).update(**{"class": "Renamed"}), r"\.class: '\w+', but task \d+ is '\w+' in another video"),
+        (lambda db: _first(db).update(**{"class": "Renamed"}), r"\.class: '\w+', but task \d+ is '\w+' in video '[^']+'"),
     ],
 )
 def test_malformed_entries_name_the_file_and_key(coin_root, change, message):

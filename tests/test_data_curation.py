@@ -219,6 +219,14 @@ def test_horizon_errors(toy, tmp_path):
             curate(release, config, bad, source, tmp_path)
     with pytest.raises(ConfigError, match="horizon: 8 is longer than any video allows .*longest selected video has 7 steps"):
         curate(release, config, 8, source, tmp_path)
+    # padding: a horizon past every video would store nothing but padded copies (was: curated, e.g. 1,000 rows a video)
+    padded = config.replace(short_video="pad")
+    for bad in (8, 1000):
+        with pytest.raises(ConfigError, match=rf"horizon: {bad} is longer than every selected video \(the longest has 7 steps.*"
+                                              r"short_video='pad'.*use a horizon <= 7"):
+            curate(release, padded, bad, source, tmp_path / "pad")
+    assert not (tmp_path / "pad").exists()
+    assert curate(release, padded, 7, source, tmp_path / "pad7")["splits"]["train"]["total"]["windows"] > 0
 
 
 def _real(root, tmp_path, **options):

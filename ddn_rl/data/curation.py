@@ -832,6 +832,12 @@ def _check_windows(plans, splits, counts, longest: int, horizon: int, config: Cu
             f"{getattr(source, 'folder', None) or source.describe()}: no video had features: none of the {selected} "
             "selected videos has a feature file (data.missing_features=skip dropped every one); check data.features_root"
         )
+    if config.short_video == "pad" and selected and horizon > longest:  # every window would be mostly its first step
+        raise ConfigError(
+            f"horizon: {horizon} is longer than every selected video (the longest has {longest} steps; {selected} videos "
+            f"in the splits): with short_video='pad' each window would be that video padded with its first step; "
+            f"use a horizon <= {longest}"
+        )
     if total_windows == 0:
         raise ConfigError(
             f"horizon: {horizon} is longer than any video allows (the longest selected video has {longest} steps; "
