@@ -180,6 +180,7 @@ CHECKS = {"train": lambda m, cfg: m.check_options(cfg), "evaluate": lambda m, cf
         ("variable_horizon", ["variable_horizon=smoke", "+t_mx=4"], r"^t_mx: unknown key of variable_horizon\.yaml"),
         # values of the wrong type for the YAML's default (were truthy strings, TypeErrors or int() tracebacks)
         ("curate", ["count_only=maybe"], r"^count_only: expected true or false, got 'maybe'"),
+        ("curate", ["horizon=${nope}"], r"^horizon: Interpolation key 'nope' not found"),  # was OmegaConf's three-line message
         ("evaluate", ["walkthrough=maybe"], r"^walkthrough: expected true or false"),
         ("train", ["horizon=abc"], r"^horizon: expected an integer, got 'abc'"),
         ("compare", ["compare=smoke", "horizons=3"], r"^horizons: expected a list, got 3"),

@@ -74,12 +74,17 @@ def check_recipe_config(cfg, config_file: str | os.PathLike) -> None:
     recipe's YAML ``config_file`` does not define, and a value whose type is not that of the YAML's default
     (booleans, integers, numbers, lists and mappings are checked; null is left to the recipe)."""
     from omegaconf import DictConfig, OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
 
     from ddn_rl.utils.config import ConfigError
 
     config_file = Path(config_file)
     known, defaults = _recipe_keys(config_file)
-    values = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+    try:
+        values = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+    except OmegaConfBaseException as err:  # an interpolation that cannot be resolved: name its key
+        text = (getattr(err, "msg", None) or str(err)).strip().splitlines()
+        raise ConfigError(f"{getattr(err, 'full_key', None) or 'config'}: {text[0] if text else type(err).__name__}") from None
     values.pop("hydra", None)
     unknown = sorted(set(values) - known)
     if unknown:
