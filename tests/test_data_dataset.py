@@ -145,6 +145,33 @@ def test_torchrl_samplers(setup):
         CrossTaskPlanning("train", horizon=T, config=config, root=cache, sampler=SliceSampler(slice_len=2))
 
 
+@pytest.mark.parametrize("keep_frames", [False, True])
+def test_row_gather_storage_gives_torchrl_storages_batches(setup, keep_frames, monkeypatch):
+    """The dataset's storage gathers rows with index_select; its batches are TorchRL TensorStorage.get's, bit for bit."""
+    from torchrl.data.replay_buffers.storages import TensorStorage
+
+    from ddn_rl.data.storages import RowGatherStorage
+
+    config, cache = setup
+    config = config.replace(keep_frames=keep_frames)
+    fast = CrossTaskPlanning("train", horizon=T, config=config, root=cache, batch_size=7, seed=3)
+    assert isinstance(fast._storage, RowGatherStorage) and isinstance(fast._storage, TensorStorage)
+    batches = [fast.sample() for _ in range(3)]
+    monkeypatch.setattr(RowGatherStorage, "get", TensorStorage.get)  # TorchRL's own path
+    plain = CrossTaskPlanning("train", horizon=T, config=config, root=cache, batch_size=7, seed=3)
+    for a in batches:
+        b = plain.sample()
+        assert _keys(a) == _keys(b) and all(torch.equal(a[k], b[k]) for k in _keys(a))
+    monkeypatch.undo()
+    storage = fast._storage
+    rows = torch.tensor([2, 0, 2])
+    for index in (rows.to(torch.int32), slice(1, 4), [0, 2]):  # other index types: TorchRL's get
+        got, ref = storage.get(index), TensorStorage.get(storage, index)
+        assert all(torch.equal(got[k], ref[k]) for k in _keys(ref))
+    with pytest.raises(IndexError):
+        storage.get(torch.tensor([-1, 10**9]))  # out of range: refused as before, not read
+
+
 def test_load_dataset_and_keep_frames(setup):
     from torchrl.data.datasets import load_dataset
 

@@ -1,7 +1,8 @@
 """``CrossTaskPlanning``: the curated planning windows (CrossTask, or COIN / NIV with ``config.dataset``) as a TorchRL offline dataset.
 
 The dataset follows TorchRL's ``BaseDatasetExperienceReplay`` convention (like ``MinariExperienceReplay``):
-a ``TensorStorage`` over a memory-mapped TensorDict in TED format, an ``ImmutableDatasetWriter``, and a
+a ``TensorStorage`` (:class:`~ddn_rl.data.storages.RowGatherStorage`, which gathers a batch's rows with
+``index_select``) over a memory-mapped TensorDict in TED format, an ``ImmutableDatasetWriter``, and a
 sampler. Each kept video's steps are stored once as one trajectory (``episode`` = video); a
 ``T``-step window is a slice of it. ``sample()`` returns windows as a ``[B, T]`` TensorDict with exactly
 the keys of ``docs/architecture.md``:
@@ -101,6 +102,7 @@ from .features import FEATURE_DIM, FeatureSource
 from .queries import OFFLINE_RL_KEYS, offline_rl_entries
 from .releases import load_release
 from .samplers import WindowSampler
+from .storages import RowGatherStorage
 
 logger = logging.getLogger(__name__)
 
@@ -429,7 +431,7 @@ class CrossTaskPlanning(BaseDatasetExperienceReplay):
         self._windows_per_batch = batch_size
         sampler = self._window_sampler(sampler, seed)
         super().__init__(
-            storage=TensorStorage(data),
+            storage=RowGatherStorage(data),
             sampler=sampler,
             writer=writer if writer is not None else ImmutableDatasetWriter(),
             collate_fn=collate_fn,
