@@ -1,6 +1,6 @@
 # Compare every system of the paper on the same data and seeds (recipes/compare.py):
 # Table 1 (procedure planning: SR, mAcc, mIoU) and Table 2 (walkthrough: Hamming, pairwise accuracy).
-# Presets (configs/compare/): full (default; on a 2-core CPU about 37 min without the diffusion planner,
+# Presets (configs/compare/): full (default; on a 2-core CPU about 35 min without the diffusion planner,
 # 'planning_systems=[...]' without diffusion, and hours with it), quick (2.3 min measured on an idle
 # 2-core CPU), smoke (seconds; tests). Figures: docs/planning.md, "Speed".
 defaults:
