@@ -54,7 +54,7 @@ def check_options(cfg: DictConfig) -> tuple[list[int], list[int], list[str], dic
     """Top-level keys, horizons, seeds, systems, sizes, confidence and checkpoints, with a clear error naming the
     key for each bad one (before any data are curated or any system trained)."""
     from ddn_rl.pipeline import check_system_names
-    from ddn_rl.utils.recipe import check_recipe_config
+    from ddn_rl.utils.recipe import check_recipe_config, check_run_options
 
     check_recipe_config(cfg, CONFIG_FILE)
     horizons, seeds, systems = list(cfg.horizons), list(cfg.seeds), list(cfg.systems)
@@ -64,13 +64,7 @@ def check_options(cfg: DictConfig) -> tuple[list[int], list[int], list[str], dic
     if not systems:
         raise ValueError("systems: empty; list at least one planning system")
     check_system_names(systems, "systems")
-    for key in ("batch_size", "eval_batch_size", "n_resamples"):
-        if isinstance(cfg[key], bool) or not isinstance(cfg[key], int) or cfg[key] < 1:
-            raise ValueError(f"{key}: must be an integer >= 1, got {cfg[key]!r}")
-    if cfg.num_threads is not None and (isinstance(cfg.num_threads, bool) or not isinstance(cfg.num_threads, int) or cfg.num_threads < 1):
-        raise ValueError(f"num_threads: must be null or an integer >= 1, got {cfg.num_threads!r}")
-    if isinstance(cfg.confidence, bool) or not isinstance(cfg.confidence, (int, float)) or not 0.0 < float(cfg.confidence) < 1.0:
-        raise ValueError(f"confidence: must be a number in (0, 1), got {cfg.confidence!r}")
+    check_run_options(cfg, {"batch_size": 1, "eval_batch_size": 1, "n_resamples": 1}, nullable=("num_threads",))
     from ddn_rl.planners.replanning import RECURRENT_STATE
 
     if cfg.recurrent_state not in RECURRENT_STATE:

@@ -446,7 +446,7 @@ def comparison_plan(cfg: DictConfig) -> tuple[list[str], list[str], list[str], l
     """The planning and walkthrough rows, every system once, the horizons and the seeds (refused when empty), after
     the top-level keys and the sizes and confidence that are only used once every job has run (each refused naming its key)."""
     from ddn_rl.pipeline import check_system_names
-    from ddn_rl.utils.recipe import check_recipe_config
+    from ddn_rl.utils.recipe import check_recipe_config, check_run_options
 
     check_recipe_config(cfg, CONFIG_FILE)
     planning = check_system_names(cfg.planning_systems, "planning_systems")
@@ -460,13 +460,7 @@ def comparison_plan(cfg: DictConfig) -> tuple[list[str], list[str], list[str], l
         raise ValueError("planning_systems and walkthrough_systems are both empty: nothing to compare")
     if not horizons or not seeds:
         raise ValueError("horizons and seeds must each list at least one value")
-    for key in ("batch_size", "eval_batch_size", "n_resamples"):
-        if isinstance(cfg[key], bool) or not isinstance(cfg[key], int) or cfg[key] < 1:
-            raise ValueError(f"{key}: must be an integer >= 1, got {cfg[key]!r}")
-    if cfg.num_threads is not None and (isinstance(cfg.num_threads, bool) or not isinstance(cfg.num_threads, int) or cfg.num_threads < 1):
-        raise ValueError(f"num_threads: must be null or an integer >= 1, got {cfg.num_threads!r}")
-    if isinstance(cfg.confidence, bool) or not isinstance(cfg.confidence, (int, float)) or not 0.0 < float(cfg.confidence) < 1.0:
-        raise ValueError(f"confidence: must be a number in (0, 1), got {cfg.confidence!r}")
+    check_run_options(cfg, {"batch_size": 1, "eval_batch_size": 1, "n_resamples": 1}, nullable=("num_threads",))
     worker_count(cfg, 1)  # a bad workers value fails now, not after the data are curated
     return planning, walkthrough, systems, horizons, seeds
 

@@ -163,25 +163,16 @@ def describe_checkpoint(checkpoint: Path, payload, searched: bool) -> dict:
 
 def check_options(cfg: DictConfig) -> None:
     """The evaluation's own options (top-level keys, split, sizes, seed, confidence, interval), before anything is loaded."""
-    from ddn_rl.utils.recipe import check_recipe_config
+    from ddn_rl.utils.recipe import check_recipe_config, check_run_options
 
     check_recipe_config(cfg, CONFIG_FILE)
     if cfg.split not in ("test", "val"):
         raise ValueError(f"split: {cfg.split!r} is not one of ['test', 'val']")
-    for key, low in (("batch_size", 1), ("bootstrap_resamples", 1), ("examples", 0), ("seed", 0)):
-        if isinstance(cfg[key], bool) or not isinstance(cfg[key], int) or cfg[key] < low:
-            raise ValueError(f"{key}: must be an integer >= {low}, got {cfg[key]!r}")
-    if not isinstance(cfg.confidence, (int, float)) or isinstance(cfg.confidence, bool):
-        raise ValueError(f"confidence: must be a number in (0, 1), got {cfg.confidence!r}")
-    if not 0.0 < float(cfg.confidence) < 1.0:
-        raise ValueError(f"confidence: must be in (0, 1), got {cfg.confidence}")
+    check_run_options(cfg, {"batch_size": 1, "bootstrap_resamples": 1, "examples": 0, "seed": 0}, nullable=("miou_batch_size",))
     if cfg.get("plan_weights", "auto") not in ("auto", "softmax", "uniform"):
         raise ValueError(f"plan_weights: {cfg.plan_weights!r} is not one of ['auto', 'softmax', 'uniform']")
     if cfg.get("interval", "videos") not in ("videos", "windows"):  # checked again where the intervals are drawn
         raise ValueError(f"interval: {cfg.interval!r} is not one of 'videos', 'windows'")
-    miou_batch = cfg.get("miou_batch_size", 32)
-    if miou_batch is not None and (isinstance(miou_batch, bool) or not isinstance(miou_batch, int) or miou_batch < 1):
-        raise ValueError(f"miou_batch_size: must be null or an integer >= 1, got {miou_batch!r}")
 
 
 def load_for_evaluation(cfg: DictConfig, device):

@@ -78,7 +78,7 @@ def check_options(cfg: DictConfig) -> dict:
     """The recipe's options, each bad one refused with a line naming its key; returns them checked."""
     from ddn_rl.pipeline import check_system_names
     from ddn_rl.planners.horizon import PlanningInputError, parse_rule
-    from ddn_rl.utils.recipe import check_recipe_config
+    from ddn_rl.utils.recipe import check_recipe_config, check_run_options
 
     check_recipe_config(cfg, CONFIG_FILE)
     t_min, t_max = _integer(cfg, "t_min", 1), _integer(cfg, "t_max", 1)
@@ -126,11 +126,7 @@ def check_options(cfg: DictConfig) -> dict:
             raise ValueError(f"checkpoints.{name}: {name} is indexed once per length on the training split; it takes no checkpoint")
         if not isinstance(path, str) or not path:
             raise ValueError(f"checkpoints.{name}: expected one checkpoint path (one model plans every length), got {path!r}")
-    for key in ("eval_batch_size", "batch_size", "n_resamples"):
-        _integer(cfg, key, 1)
-    confidence = cfg.get("confidence")
-    if isinstance(confidence, bool) or not isinstance(confidence, (int, float)) or not 0.0 < float(confidence) < 1.0:
-        raise ValueError(f"confidence: must be a number in (0, 1), got {confidence!r}")
+    check_run_options(cfg, {"eval_batch_size": 1, "batch_size": 1, "n_resamples": 1})
     return {"lengths": list(range(t_min, t_max + 1)), "train_horizon": train_horizon, "train_horizons": train_horizons, "systems": systems,
             "rules": {name: list(rules.get(name) or []) for name in systems}, "checkpoints": checkpoints}
 

@@ -19,6 +19,10 @@ Examples:
     Traceback (most recent call last):
     ...
     ddn_rl.utils.config.ConfigError: progress: expected true or false, got 'maybe'
+    >>> check_run_options(OmegaConf.create({"batch_size": 0, "confidence": 0.9}), {"batch_size": 1})
+    Traceback (most recent call last):
+    ...
+    ValueError: batch_size: must be an integer >= 1, got 0
     >>> make_device("cpu")
     device(type='cpu')
     >>> make_device("tpu")
@@ -33,7 +37,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-__all__ = ["check_recipe_config", "make_device"]
+__all__ = ["check_recipe_config", "check_run_options", "make_device"]
 
 
 def _recipe_keys(config_file: Path) -> tuple[set[str], dict[str, Any]]:
@@ -94,6 +98,24 @@ def check_recipe_config(cfg, config_file: str | os.PathLike) -> None:
         problem = _type_problem(values.get(key), default)
         if problem:
             raise ConfigError(f"{key}: {problem}, got {values[key]!r}")
+
+
+def check_run_options(cfg, integers, nullable=(), confidence: bool = True) -> None:
+    """Refuse (``ValueError`` naming the key) ``cfg[key]`` that is not an integer ``>= integers[key]``, a
+    ``nullable`` key that is neither null nor an integer ``>= 1``, and (``confidence``) a ``cfg.confidence``
+    outside ``(0, 1)``: the run options every evaluating recipe shares."""
+    def integer(value, least):
+        return not isinstance(value, bool) and isinstance(value, int) and value >= least
+
+    for key, least in integers.items():
+        if not integer(cfg.get(key), least):
+            raise ValueError(f"{key}: must be an integer >= {least}, got {cfg.get(key)!r}")
+    for key in nullable:
+        if cfg.get(key) is not None and not integer(cfg.get(key), 1):
+            raise ValueError(f"{key}: must be null or an integer >= 1, got {cfg.get(key)!r}")
+    value = cfg.get("confidence")
+    if confidence and (isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 < float(value) < 1.0):
+        raise ValueError(f"confidence: must be a number in (0, 1), got {value!r}")
 
 
 def make_device(name):
