@@ -33,15 +33,6 @@ RESULTS = REPO / "benchmarks" / "results" / "system_steps.json"
 SYSTEMS = ("ddn", "ddn_paper", "ddn_no_p", "ddn_no_t", "upn", "uaaa", "wltdo", "visual_ordering", "causal_infogan", "diffusion")
 
 
-def model_config(name: str) -> dict:
-    """``ddn_rl/conf/model/<name>.yaml`` of this checkout, without ``name`` (what ``recipes/compare.py`` passes)."""
-    from omegaconf import OmegaConf
-
-    cfg = OmegaConf.to_container(OmegaConf.load(REPO / "ddn_rl" / "conf" / "model" / f"{name}.yaml"), resolve=True)
-    cfg.pop("name", None)
-    return cfg
-
-
 def datasets(args, frames: bool):
     """The training windows: the default curated ones (``frames``: with the start frames) or, with ``--toy``, synthetic ones."""
     if args.toy:
@@ -77,7 +68,9 @@ def loss_entries(system, batch, seed: int = 0) -> dict:
 
 
 def measure(name: str, new_pkg, old_pkg, data, args) -> dict:
-    config = model_config(name)
+    from ddn_rl.pipeline import model_config
+
+    config = model_config(name)  # this checkout's ddn_rl/conf/model/<name>.yaml, as recipes/compare.py reads it
     if args.toy and name == "diffusion":
         config["num_tasks"] = 3  # the synthetic windows' tasks
     torch.manual_seed(0)
