@@ -78,6 +78,29 @@ def test_condition_holds_start_at_the_first_step_and_goal_at_the_last():
         model.task_onehot(torch.tensor([2]))
 
 
+@pytest.mark.parametrize("kernel_size", [1, 3, 5])
+@pytest.mark.parametrize("num_tasks", [0, 3])
+def test_condition_features_equal_the_convolution_of_the_condition_sequence(kernel_size, num_tasks):
+    torch.manual_seed(0)
+    model = PlanDiffusionModel(7, 4, num_tasks, hidden_dim=8, dim_mults=(1,), kernel_size=kernel_size, task_hidden=8)
+    model.set_observation_statistics(torch.randn(7), torch.rand(7) + 0.5)
+    weight = model.unet.input_condition.weight
+    for horizon in (1, 2, 3, 4, 6):  # shorter and longer than the kernel
+        start, goal = torch.randn(5, 7), torch.randn(5, 7)
+        task = model.task_onehot(torch.randint(0, num_tasks, (5,))) if num_tasks else None
+        dense = model.unet.encode_condition(model.condition(start, goal, task, horizon))
+        sparse = model.condition_features(start, goal, task, horizon)
+        assert sparse.shape == dense.shape == (5, 8, horizon)
+        assert torch.allclose(sparse, dense, atol=1e-5)
+        upstream = torch.randn_like(dense)
+        g_dense, = torch.autograd.grad(dense, weight, upstream)
+        g_sparse, = torch.autograd.grad(sparse, weight, upstream)
+        assert torch.allclose(g_sparse, g_dense, atol=1e-5)
+    if num_tasks:
+        with pytest.raises(ValueError, match="task condition"):
+            model.condition_features(start, goal, None, 3)
+
+
 def test_loss_entries_gradients_and_suffix_training():
     data = _data()
     model = PlanDiffusionModel(8, 5, 3, hidden_dim=8, dim_mults=(1,), task_hidden=8)
@@ -91,8 +114,8 @@ def test_loss_entries_gradients_and_suffix_training():
     out["loss_denoise"].backward()
     assert model.unet.input_x.weight.grad.abs().sum() > 0
     seen = []
-    original = model.condition
-    model.condition = lambda *a, **k: seen.append(a[3]) or original(*a, **k)
+    original = model.condition_features
+    model.condition_features = lambda *a, **k: seen.append(a[3]) or original(*a, **k)
     suffix = PlanDiffusionLoss(model, suffix_prob=1.0)
     for _ in range(6):
         suffix(batch)

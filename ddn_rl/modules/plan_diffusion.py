@@ -11,6 +11,9 @@ of closed-loop replanning) still sees both.
 
 - :meth:`PlanDiffusionModel.condition` builds the condition sequence; observations are standardised with
   the training statistics held as buffers (:meth:`set_observation_statistics`; identity until set).
+- :meth:`PlanDiffusionModel.condition_features`: the U-Net's input-layer share of that sequence, computed from
+  start, goal and task directly (the sequence is mostly zeros: a third of the dense convolution's arithmetic);
+  training and sampling use it.
 - :meth:`PlanDiffusionModel.denoise`: the :class:`~ddn_rl.modules.temporal_unet.TemporalUNet` estimate of
   the clean actions ``x̂_0`` from the noisy ones at diffusion step ``t`` (PDPP predicts ``x_0``, not the
   noise).
@@ -134,6 +137,35 @@ class PlanDiffusionModel(nn.Module):
         parts.append(obs.reshape(b, 2 * self.obs_dim, horizon))
         return torch.cat(parts, 1)
 
+    def condition_features(self, start: torch.Tensor, goal: torch.Tensor, task: torch.Tensor | None, horizon: int) -> torch.Tensor:
+        """The U-Net's condition features ``[B, H, T]``: ``unet.encode_condition(condition(...))`` without the sequence.
+
+        The condition is sparse (the task at every step, the start only at step 0, the goal only at step
+        ``T − 1``), so its convolution is three products with the kernel's taps, ``[B, C or D] @ [C or D, H·K]``,
+        each tap then sent to the steps it reaches: about a third of the dense convolution's arithmetic, and
+        none of the ``[B, C + 2D, T]`` zeros. The same features up to fp32 rounding (the sums in another order).
+        """
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {horizon}")
+        conv = self.unet.input_condition
+        if conv is None:
+            return None
+        b, d, c = start.shape[0], self.obs_dim, self.num_tasks
+        if c and (task is None or task.shape != (b, c)):
+            raise ValueError(f"the task condition must be [{b}, {c}], got {None if task is None else tuple(task.shape)}")
+        hidden, _, k = conv.weight.shape
+        taps = conv.weight.transpose(0, 1).reshape(c + 2 * d, hidden * k)  # [C + 2D, H·K]: channel-major
+        pad = conv.padding[0]
+        # reach[k, t] = 1 where tap k of the kernel centred on step t reads step t + k - pad
+        source = torch.arange(horizon, device=start.device)[None, :] + torch.arange(k, device=start.device)[:, None] - pad
+        dtype = taps.dtype
+        features = (self.standardize(start) @ taps[c : c + d]).view(b, hidden, k) @ (source == 0).to(dtype)
+        features = features + (self.standardize(goal) @ taps[c + d :]).view(b, hidden, k) @ (source == horizon - 1).to(dtype)
+        if c:
+            inside = ((source >= 0) & (source < horizon)).to(dtype)  # the task is at every step
+            features = features + (task.to(dtype) @ taps[:c]).view(b, hidden, k) @ inside
+        return features
+
     # -- denoising -----------------------------------------------------------------------------------
     def denoise(self, x_t: torch.Tensor, t: torch.Tensor, condition_features: torch.Tensor) -> torch.Tensor:
         """``x̂_0 [B, A, T]`` from the noisy actions ``x_t [B, A, T]`` at steps ``t [B]``."""
@@ -159,7 +191,7 @@ class PlanDiffusionModel(nn.Module):
         b, k, device = start.shape[0], int(num_samples), start.device
         if self.num_tasks and task is None:
             task = self.task_onehot(self.predict_task(start, goal).argmax(-1))
-        features = self.unet.encode_condition(self.condition(start, goal, task, horizon))
+        features = self.condition_features(start, goal, task, horizon)
         features = features.repeat_interleave(k, dim=0)  # [B*K, H, T]: each query's features for its K plans
         gen_device = generator.device if generator is not None else device
 

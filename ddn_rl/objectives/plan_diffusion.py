@@ -185,7 +185,7 @@ class PlanDiffusionLoss(LossModule):
         x_t = model.schedule.add_noise(x0, t, torch.randn_like(x0))
         task_logits = model.predict_task(start, goal)
         task = model.task_onehot(inputs.get("task"))
-        features = model.unet.encode_condition(model.condition(start, goal, task, horizon))
+        features = model.condition_features(start, goal, task, horizon)
         x0_hat = model.denoise(x_t, t, features)
         w = self.step_weights(horizon, x0.device)
         per_step = (x0_hat - x0).pow(2).sum(1)  # [B, T]
