@@ -23,7 +23,9 @@ with bootstrap intervals over test videos, and aggregated; the same self-descrip
 The jobs (one per horizon, seed and system) run in ``workers`` processes at ``num_threads`` each
 (default 2; 1 = one after another in this process): each is seeded on its own and the results are
 gathered in the sequential order, so the tables do not depend on ``workers``; the data of every horizon
-is curated (and checked) here first and the workers read it from the cache.
+is curated (and checked) here first and the workers read it from the cache. A system whose results
+do not depend on the seed (``seed_invariant``: retrieval) runs once per horizon; its record is used for
+every seed (``same_as_seed`` in ``results.json``), which is what running it again would give.
 
 Usage::
 
@@ -36,6 +38,7 @@ Usage::
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import math
@@ -271,6 +274,16 @@ def run_job(cfg: DictConfig, name: str, horizon: int, seed: int, run_dir: str, t
     if cfg.num_threads:
         torch.set_num_threads(int(cfg.num_threads))
     return run_one(cfg, name, horizon, seed, system_data(cfg, horizon, name), Path(run_dir), set(tables), snapshot)
+
+
+def warm_worker() -> None:
+    """What a worker imports before its first job, while this process loads and checks the data."""
+    import torch  # noqa: F401
+
+    import ddn_rl.baselines  # noqa: F401  (every system's module)
+    import ddn_rl.data.dataset  # noqa: F401  (torchrl's replay buffers)
+    import ddn_rl.evaluation.evaluate  # noqa: F401
+    import ddn_rl.training  # noqa: F401
 
 
 def job_config(cfg: DictConfig) -> DictConfig:
@@ -582,7 +595,7 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
     from ddn_rl.training.logging import close_logger, log_scalars, make_logger
     from ddn_rl.utils.config import build_config
     from ddn_rl.utils.io import atomic_write_text
-    from ddn_rl.utils.jobs import run_jobs
+    from ddn_rl.utils.jobs import run_jobs, start_pool
     from ddn_rl.utils.recipe import make_device
 
     from ddn_rl.training.rundir import check_owner
@@ -600,24 +613,39 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
     per_window: dict = {}
     data_info: dict[int, dict] = {}
     t_start = time.perf_counter()
+    # the workers start now and import what the jobs need while the data are loaded and checked here
+    pool = start_pool(worker_count(cfg, len(horizons) * len(seeds) * len(systems)), warm_up=warm_worker)
     try:
         from ddn_rl.systems import build_system
 
         for horizon in horizons:  # curated (once, here) and checked before any job starts
             data_info[horizon] = load_horizon(cfg, horizon, systems)[2]
         info = data_info[horizons[0]]
+        invariant = set()  # systems whose results do not depend on the seed: one job per horizon serves every seed
         for name in systems:  # every system can fill its tables (refused now, not after the jobs before it)
-            check_tables(build_system(name, info["obs_dim"], info["num_actions"], horizons[0], model_config(cfg, name, 0, snapshot)),
-                         name, {t for t, names in (("planning", planning), ("walkthrough", walkthrough)) if name in names})
+            system = build_system(name, info["obs_dim"], info["num_actions"], horizons[0], model_config(cfg, name, 0, snapshot))
+            check_tables(system, name, {t for t, names in (("planning", planning), ("walkthrough", walkthrough)) if name in names})
+            if getattr(system, "seed_invariant", False) and name not in SEEDED_SAMPLERS:
+                invariant.add(name)
         # every (T, seed, system) job, on the same windows; gathered in this order whatever ran them
         jobs = [(horizon, seed, name) for horizon in horizons for seed in seeds for name in systems]
+        ran = [job for job in jobs if job[2] not in invariant or job[1] == seeds[0]]
         shared = job_config(cfg)
         args = [(shared, name, horizon, seed, str(run_dir),
                  sorted(t for t, names in (("planning", planning), ("walkthrough", walkthrough)) if name in names), snapshot)
-                for horizon, seed, name in jobs]
-        workers = worker_count(cfg, len(jobs))
-        labels = [f"T={horizon} seed={seed} {name}" for horizon, seed, name in jobs]
-        for (horizon, seed, name), rec in zip(jobs, run_jobs(run_job, args, workers=workers, labels=labels)):
+                for horizon, seed, name in ran]
+        workers = worker_count(cfg, len(ran))
+        labels = [f"T={horizon} seed={seed} {name}" for horizon, seed, name in ran]
+        results_in_order = run_jobs(run_job, args, workers=workers, labels=labels, pool=pool)
+        pool = None  # run_jobs shuts it down
+        first_seed: dict[tuple[int, str], dict] = {}
+        for horizon, seed, name in jobs:
+            if name in invariant and seed != seeds[0]:  # the first seed's job, which a seed does not change
+                rec = {**copy.deepcopy(first_seed[horizon, name]), "seed": seed, "same_as_seed": seeds[0], "train_s": 0.0, "eval_s": 0.0}
+            else:
+                rec = next(results_in_order)
+                if name in invariant:
+                    first_seed[horizon, name] = copy.deepcopy(rec)
             split_per_window(rec, per_window)
             records.append(rec)
             summary = {f"T{horizon}/{t}/{name}/{k}": v for t in ("planning", "walkthrough") if t in rec for k, v in rec[t]["metrics"].items()}
@@ -650,6 +678,8 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
         write_results(run_dir / "results.json", results)
         log_summary(logger, run_dir, tables, md, planning, walkthrough, ", ".join(sources) + " features", step=len(records) + 1)
     finally:
+        if pool is not None:  # refused before any job ran
+            pool.shutdown(wait=False, cancel_futures=True)
         close_logger(logger)
     print(text)
     print(f"wrote {run_dir / 'tables.md'} and {run_dir / 'results.json'}")

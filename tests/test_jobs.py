@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from ddn_rl.utils.jobs import JobError, available_cpus, run_jobs
+from ddn_rl.utils.jobs import JobError, available_cpus, run_jobs, start_pool
 
 
 def slow_square(x: int, delay: float) -> tuple[int, int]:
@@ -26,6 +26,30 @@ def die(x: int) -> int:
         time.sleep(0.5)  # the first job is done by then
         os._exit(3)  # a worker killed mid-job
     return x
+
+
+WARMED = []
+
+
+def warm() -> None:
+    WARMED.append(os.getpid())
+
+
+def warmed_pid(x: int) -> tuple[int, list]:
+    time.sleep(0.2)  # both workers get a job
+    return x, list(WARMED)
+
+
+def test_a_started_pool_warms_every_worker_before_its_jobs():
+    pool = start_pool(2, warm_up=warm)
+    out = list(run_jobs(warmed_pid, [(0,), (1,), (2,), (3,)], workers=2, labels=list("abcd"), pool=pool))
+    assert [x for x, _ in out] == [0, 1, 2, 3]
+    assert all(len(seen) == 1 for _, seen in out) and len({seen[0] for _, seen in out}) == 2  # once in each of two workers
+    assert WARMED == []  # not in this process
+    assert pool._shutdown_thread  # run_jobs shut it down
+    assert start_pool(1, warm_up=warm) is None  # one worker: the jobs run here
+    pool = start_pool(2)
+    assert list(run_jobs(fail_on, [(0,)], workers=1, labels=["a"], pool=pool)) == [0] and pool._shutdown_thread
 
 
 def test_results_come_in_job_order_from_several_processes():

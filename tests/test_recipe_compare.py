@@ -174,3 +174,23 @@ def test_reuse_runs_evaluates_kept_checkpoints_instead_of_retraining(tmp_path, c
         assert again[name]["reused_checkpoint"].endswith(f"seed0/{name}/checkpoints/best.pt")
         assert again[name]["planning"]["metrics"] == runs[name]["planning"]["metrics"]
     assert not (second / "runs" / "T3" / "seed0" / "ddn" / "checkpoints").exists()  # nothing trained
+
+
+@pytest.mark.slow  # recipe subprocess runs
+def test_a_seed_invariant_system_runs_once_per_horizon_for_every_seed(tmp_path, cache_root):
+    """Retrieval (``seed_invariant``) runs for the first seed only; its record for seed 1 is what a run of seed 1 gives."""
+    base = [sys.executable, str(RECIPE), "compare=smoke", f"data.cache_root={cache_root}", "logger=none",
+            "planning_systems=[random,retrieval]", "walkthrough_systems=[retrieval]"]
+    both, alone = tmp_path / "both", tmp_path / "alone"
+    for seeds, run_dir in (("[0,1]", both), ("[1]", alone)):
+        proc = subprocess.run(base + [f"seeds={seeds}", f"hydra.run.dir={run_dir}"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+        assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    runs = {(r["system"], r["seed"]): r for r in json.loads((both / "results.json").read_text())["runs"]}
+    assert [key for key in runs] == [("random", 0), ("retrieval", 0), ("random", 1), ("retrieval", 1)]  # the jobs' order
+    copied, run_alone = runs["retrieval", 1], json.loads((alone / "results.json").read_text())["runs"][1]
+    assert copied["same_as_seed"] == 0 and "same_as_seed" not in runs["retrieval", 0] and "same_as_seed" not in runs["random", 1]
+    assert run_alone["system"] == "retrieval" and run_alone["seed"] == 1 and "same_as_seed" not in run_alone
+    for table in ("planning", "walkthrough", "uncertainty"):
+        assert copied[table] == run_alone[table] == runs["retrieval", 0][table]
+    assert runs["random", 0]["planning"] != runs["random", 1]["planning"]  # a seeded system still runs per seed
+    assert not list((both / "runs").glob("T3/seed1/retrieval"))  # no second job

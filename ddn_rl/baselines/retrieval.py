@@ -159,6 +159,7 @@ class RetrievalSystem(PlanningSystem):
 
     trainable = False
     supports_walkthrough = True
+    seed_invariant = True  # nearest neighbours of the training windows; ties to the first-indexed
 
     def __init__(self, obs_dim: int, num_actions: int, horizon: int, config=None):
         super().__init__(obs_dim, num_actions, horizon, config)

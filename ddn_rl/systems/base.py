@@ -86,6 +86,9 @@ class PlanningSystem(nn.Module):
     system_name: ClassVar[str] = "?"
     trainable: ClassVar[bool] = True
     supports_walkthrough: ClassVar[bool] = False
+    #: nothing random in fitting, planning or ordering: the results are the same for every seed (a comparison
+    #: runs such a system once per horizon)
+    seed_invariant: ClassVar[bool] = False
 
     def __init__(self, obs_dim: int, num_actions: int, horizon: int, config: Mapping[str, Any] | None = None):
         super().__init__()

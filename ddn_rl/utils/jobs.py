@@ -6,7 +6,8 @@ yields the results in the jobs' order (a result waits until every earlier one ha
 caller that gathers them builds exactly what the sequential loop builds. A job that raises stops the
 run: the jobs not yet started are cancelled and a :class:`JobError` naming the job (its label) is raised
 from the original exception; a worker that dies (killed, out of memory) is reported the same way. On
-Linux the workers end with the process that started them, however it ends.
+Linux the workers end with the process that started them, however it ends. :func:`start_pool` starts the
+workers ahead of the jobs, each running a warm-up (its imports) while the caller prepares them.
 
 ``fn`` must be a module-level function. One defined in a script (``__main__``) or in a module loaded
 from a file path (not importable by its name) is found again in the workers by its file.
@@ -29,7 +30,7 @@ import os
 import sys
 from typing import Any, Callable, Iterator, Sequence
 
-__all__ = ["JobError", "at_process_exit", "available_cpus", "run_jobs"]
+__all__ = ["JobError", "at_process_exit", "available_cpus", "run_jobs", "start_pool"]
 
 
 class JobError(RuntimeError):
@@ -104,7 +105,34 @@ def _call(ref: _FileFunction, args: tuple) -> Any:
     return ref.resolve()(*args)
 
 
-def run_jobs(fn: Callable, jobs: Sequence[tuple], *, workers: int, labels: Sequence[str]) -> Iterator[Any]:
+def _start_worker(warm_up: _FileFunction | None) -> None:
+    _die_with_parent()
+    if warm_up is not None:
+        warm_up.resolve()()
+
+
+def _started() -> None:
+    """The task :func:`start_pool` gives each worker so that it is spawned at once."""
+
+
+def start_pool(workers: int, warm_up: Callable[[], None] | None = None):
+    """A pool of ``workers`` spawned processes, started now: each runs ``warm_up()`` (a module-level function,
+    e.g. importing what the jobs need) while the caller goes on preparing them. Hand it to :func:`run_jobs`
+    (``pool=``), which shuts it down; None for ``workers <= 1``."""
+    if int(workers) <= 1:
+        return None
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    ref = _FileFunction(warm_up) if warm_up is not None else None
+    pool = ProcessPoolExecutor(max_workers=int(workers), mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_start_worker, initargs=(ref,))
+    for _ in range(int(workers)):  # a worker is spawned per task submitted while none is idle
+        pool.submit(_started)
+    return pool
+
+
+def run_jobs(fn: Callable, jobs: Sequence[tuple], *, workers: int, labels: Sequence[str], pool=None) -> Iterator[Any]:
     """Yield ``fn(*job)`` for each job, in the jobs' order, computed by ``workers`` processes (module doc).
 
     Args:
@@ -112,12 +140,16 @@ def run_jobs(fn: Callable, jobs: Sequence[tuple], *, workers: int, labels: Seque
         jobs: the argument tuples.
         workers: processes (``<= 1``: every job here, in order); never more than there are jobs.
         labels: one name per job, for errors.
+        pool: a pool from :func:`start_pool` to run them in (``workers`` is then its size); shut down here.
     """
     jobs = [tuple(job) for job in jobs]
     labels = [str(label) for label in labels]
     if len(labels) != len(jobs):
         raise ValueError(f"run_jobs: {len(labels)} labels for {len(jobs)} jobs")
     workers = min(int(workers), len(jobs))
+    if workers <= 1 and pool is not None:
+        pool.shutdown(wait=False, cancel_futures=True)
+        pool = None
     if workers <= 1:
         for label, job in zip(labels, jobs):
             try:
@@ -127,12 +159,11 @@ def run_jobs(fn: Callable, jobs: Sequence[tuple], *, workers: int, labels: Seque
             yield result
         return
 
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
     from concurrent.futures.process import BrokenProcessPool
 
     ref = _FileFunction(fn)
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"), initializer=_die_with_parent)
+    if pool is None:
+        pool = start_pool(workers)
     done = 0
     try:
         futures = [pool.submit(_call, ref, job) for job in jobs]
