@@ -422,3 +422,19 @@ def test_walkthrough_only_systems_train_with_ordering_validation(name, tmp_path)
     assert 0.0 <= result.val_metrics["pairwise_accuracy"] <= 1.0 and "hamming_distance" in result.val_metrics
     assert all("val/pairwise_accuracy" in record for record in result.history)
     assert "success_rate" in result.val_metrics  # the walkthrough exact-order rate, not a planning one
+
+
+def test_feature_standardizer_statistics_and_inputs_left_alone():
+    from ddn_rl.baselines.common import FeatureStandardizer
+
+    torch.manual_seed(0)
+    chunks = [torch.randn(50, 6) * 3 + 1, torch.randn(30, 6).double() * 2 - 1]
+    kept = [c.clone() for c in chunks]
+    s = FeatureStandardizer(6)
+    for c in chunks:
+        s.update(c)
+    assert all(torch.equal(c, k) for c, k in zip(chunks, kept))  # a float64 input is not squared in place
+    s.finalize()
+    every = torch.cat([c.double() for c in chunks])
+    assert torch.allclose(s.mean.double(), every.mean(0), atol=1e-6)
+    assert torch.allclose(s.std.double(), every.std(0, unbiased=False), atol=1e-6)
