@@ -651,6 +651,7 @@ def run_comparison(cfg: DictConfig, run_dir: Path) -> dict:
             summary = {f"T{horizon}/{t}/{name}/{k}": v for t in ("planning", "walkthrough") if t in rec for k, v in rec[t]["metrics"].items()}
             log_scalars(logger, summary, step=len(records))
             print_run(rec, horizon, seed, name)
+        results_in_order.close()
         confidence = float(cfg.confidence)
         tables, md = make_tables(cfg, records, per_window, planning, walkthrough)
         elapsed = time.perf_counter() - t_start

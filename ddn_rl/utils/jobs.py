@@ -175,11 +175,11 @@ def run_jobs(fn: Callable, jobs: Sequence[tuple], *, workers: int, labels: Seque
             except Exception as err:
                 raise JobError(label, err) from err
             done += 1
+            if done == len(jobs):  # every job has run: the workers exit while the caller uses the last result
+                pool.shutdown(wait=False)  # (the caller may stop iterating after it; they are joined at exit)
             yield result
     finally:
-        if done == len(jobs):  # every result handed over (the caller may stop iterating after the last)
-            pool.shutdown(wait=True)
-        else:  # a failure or an interrupted caller: cancel what has not started, stop what is running
+        if done < len(jobs):  # a failure or an interrupted caller: cancel what has not started, stop what is running
             processes = list((getattr(pool, "_processes", None) or {}).values())  # this pool's own workers
             pool.shutdown(wait=False, cancel_futures=True)
             for process in processes:
