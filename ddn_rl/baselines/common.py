@@ -158,7 +158,7 @@ class FeatureStandardizer(nn.Module):
         if self._sum is None:
             self.reset()
         flat = x.reshape(-1, self.dim).to(torch.float64).cpu()
-        if flat.data_ptr() == x.data_ptr():  # x was float64 on the CPU already: not ours to square in place
+        if x.dtype == torch.float64 and x.device.type == "cpu":  # flat may be x itself: not ours to square in place
             flat = flat.clone()
         self._sum += flat.sum(0)
         self._sumsq += flat.square_().sum(0)  # in place: the same values as pow(2), without another copy

@@ -147,9 +147,7 @@ class PlanDiffusionModel(nn.Module):
         """
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
-        conv = self.unet.input_condition
-        if conv is None:
-            return None
+        conv = self.unet.input_condition  # never None: the condition has 2D >= 2 channels
         b, d, c = start.shape[0], self.obs_dim, self.num_tasks
         if c and (task is None or task.shape != (b, c)):
             raise ValueError(f"the task condition must be [{b}, {c}], got {None if task is None else tuple(task.shape)}")
