@@ -53,6 +53,12 @@ def test_batches_have_exactly_the_contract_keys_and_semantics(train):
     for key in ("is_init", ("next", "done"), ("next", "terminated"), ("next", "truncated")):
         assert batch[key].shape == (B, T, 1) and batch[key].dtype == torch.bool, key
     assert torch.equal(batch["goal_observation"], batch["next", "observation"][:, -1:].expand(B, T, D))
+    # the goal is one [B, 1, D] copy of its own, expanded: no alias of the next observations, and an in-place
+    # write to it fails rather than silently changing every step's goal
+    goal = batch["goal_observation"]
+    assert goal.stride(1) == 0 and goal.untyped_storage().nbytes() == B * D * 4
+    with pytest.raises(RuntimeError):
+        goal.add_(1.0)
     assert (batch["prev_action"][:, 0] == A).all() and torch.equal(batch["prev_action"][:, 1:], batch["action"][:, :-1])
     assert torch.equal(batch["step_count"], torch.arange(T).expand(B, T))
     assert batch["is_init"][:, 0].all() and not batch["is_init"][:, 1:].any()

@@ -47,6 +47,7 @@ from torch.func import functional_call
 
 from ddn_rl.baselines.common import FeatureStandardizer, check_clips, require_positive, resolve_config, window_clips
 from ddn_rl.modules import mlp
+from ddn_rl.utils.indexing import take_steps
 from ddn_rl.systems.base import PlanningSystem, register_system
 
 __all__ = ["CausalInfoGANSystem", "gaussian_log_prob"]
@@ -173,9 +174,9 @@ class CausalInfoGANSystem(PlanningSystem):
             # pair j is (clip j, clip j + 1) of the walkthrough clips [o_0, o'_0, ..., o'_{T-1}]: only the picked
             # clips are gathered and standardised (elementwise, so the same values as standardising all of them)
             start, after = batch["observation"][:, :1], batch["next", "observation"]
-            pick = torch.rand((batch.shape[0], steps), device=after.device).argsort(1)[:, :k, None]
-            second = torch.take_along_dim(after, pick, dim=1)
-            first = torch.where(pick == 0, start, torch.take_along_dim(after, (pick - 1).clamp_(min=0), dim=1))
+            pick = torch.rand((batch.shape[0], steps), device=after.device).argsort(1)[:, :k]
+            second = take_steps(after, pick)
+            first = torch.where(pick[..., None] == 0, start, take_steps(after, (pick - 1).clamp_(min=0)))
             pairs = torch.cat([self._features(first), self._features(second)], -1)  # [B, k, 2D]
         else:
             clips = self._features(window_clips(batch))

@@ -561,7 +561,9 @@ class CrossTaskPlanning(BaseDatasetExperienceReplay):
         first = torch.zeros(B, T, 1, dtype=torch.bool)
         first[:, 0] = True
         next_obs = flat["next", "observation"]
-        goal = next_obs[:, -1:].expand_as(next_obs).clone()
+        # every step's goal is the window's last observation: one [B, 1, D] copy, expanded (not a [B, T, D] one;
+        # an in-place write to it fails instead of changing the other steps)
+        goal = next_obs[:, -1:].clone().expand_as(next_obs)
         steps = torch.arange(T).expand(B, T).clone()
         out = {
             "observation": flat["observation"],

@@ -45,6 +45,7 @@ MIOU_BATCH_SIZE = 32
 #: (its test loader does not shuffle): the batches of ``miou/cumulative``.
 MIOU_CUMULATIVE_BATCH_SIZE = 256
 from ddn_rl.metrics.walkthrough import hamming_distance, pairwise_accuracy, walkthrough_metrics
+from ddn_rl.utils.indexing import take_steps
 
 
 @dataclass
@@ -334,7 +335,7 @@ def order_shuffled_clips(system, batch, generator: torch.Generator, device=None)
     put them back; returns ``[B, T+1]``: the true index of the clip placed at each position."""
     clips = walkthrough_clips(batch).cpu()
     sigma = shuffle_middle(clips.shape[0], clips.shape[1], generator)
-    shuffled = torch.take_along_dim(clips, sigma[..., None], dim=1)
+    shuffled = take_steps(clips, sigma)
     perm = system.order(shuffled if device is None else shuffled.to(device)).to("cpu").long()
     return torch.take_along_dim(sigma, perm, dim=1)
 
