@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 from ddn_rl.utils.config import build_config, config_dict
+from ddn_rl.utils.finite import all_finite
 
 __all__ = [
     "FeatureStandardizer",
@@ -124,7 +125,7 @@ def check_clips(system, clips: torch.Tensor) -> None:
         raise ValueError(f"a walkthrough needs at least 2 clips (first and last), got {clips.shape[1]}")
     if clips.shape[-1] != system.obs_dim:
         raise ValueError(f"clips have width {clips.shape[-1]}, but this {system.system_name} model was built for width {system.obs_dim}")
-    if not torch.isfinite(clips).all():
+    if not all_finite(clips):
         raise ValueError("clips contain NaN or inf values")
 
 

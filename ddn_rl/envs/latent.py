@@ -91,8 +91,6 @@ Examples:
 
 from __future__ import annotations
 
-import math
-
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -101,6 +99,7 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 
 from ddn_rl.envs.score import PlanScore, plan_score
 from ddn_rl.envs.sources import NormalQueries, as_query_source
+from ddn_rl.utils.finite import all_finite
 
 __all__ = [
     "ACTION_MODES", "LatentPlanningEnv", "REWARDS", "RELAXATIONS", "all_finite", "squared_distance",
@@ -148,19 +147,6 @@ class _IdentityWorldModel(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set(self.out_keys[0], tensordict.get(self.in_keys[0]))
         return tensordict
-
-
-def all_finite(value: torch.Tensor) -> bool:
-    """True when ``value`` has no NaN or inf (one min/max pass: NaN propagates through both).
-
-    Examples:
-        >>> all_finite(torch.tensor([1.0, 2.0])), all_finite(torch.tensor([1.0, float("nan")]))
-        (True, False)
-    """
-    if value.numel() == 0:
-        return True
-    low, high = torch.aminmax(value.detach())
-    return math.isfinite(float(low)) and math.isfinite(float(high))
 
 
 def check_features(name: str, value: torch.Tensor, width: int, what: str) -> None:

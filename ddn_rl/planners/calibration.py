@@ -35,6 +35,7 @@ from typing import Iterable
 import torch
 
 from ddn_rl.planners.search import PlanningInputError
+from ddn_rl.utils.finite import all_finite
 
 __all__ = ["calibrate_goal_variance", "calibrate_stop_epsilon", "goal_variance_in_use", "stop_index"]
 
@@ -159,7 +160,7 @@ def calibrate_stop_epsilon(distance: torch.Tensor, true_index: torch.Tensor) -> 
     if distance.ndim != 2 or distance.shape[0] == 0 or true_index.shape != distance.shape[:1]:
         raise PlanningInputError(f"calibrate_stop_epsilon: distance must be [N, L] and true_index [N], got "
                                  f"{tuple(distance.shape)} and {tuple(true_index.shape)}")
-    if not bool(torch.isfinite(distance).all()):
+    if not all_finite(distance):
         raise PlanningInputError("calibrate_stop_epsilon: the distances hold NaN or inf values")
     if true_index.min() < 0 or true_index.max() >= distance.shape[1]:
         raise PlanningInputError(f"calibrate_stop_epsilon: true_index must be in [0, {distance.shape[1]})")

@@ -38,6 +38,8 @@ from typing import Any
 
 import torch
 
+from ddn_rl.utils.finite import all_finite
+
 __all__ = ["MAX_CLIPS", "OrderingInputError", "exact_ordering", "greedy_ordering", "path_score", "middle_permutations"]
 
 #: the largest N the exhaustive solver accepts ((N-2)! = 40320 orders at N = 10)
@@ -93,7 +95,7 @@ def _check_scores(scores: Any, log_scores: bool) -> torch.Tensor:
         )
     if not s.is_floating_point():
         s = s.to(torch.get_default_dtype())
-    if not torch.isfinite(s).all():
+    if not all_finite(s):
         raise OrderingInputError("scores contains NaN or infinite values")
     if log_scores:
         if (s < 0).any():

@@ -41,7 +41,7 @@ import math
 
 import torch
 
-from ddn_rl.envs.latent import all_finite
+from ddn_rl.utils.finite import all_finite
 from ddn_rl.planners.ordering import exact_ordering
 from ddn_rl.planners.search import LatentSearch, PlanningInputError, positive_int, resolve_mode
 

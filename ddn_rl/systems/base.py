@@ -36,6 +36,8 @@ from typing import Any, Callable, ClassVar, Mapping
 import torch
 from torch import nn
 
+from ddn_rl.utils.finite import all_finite
+
 SYSTEMS: dict[str, type["PlanningSystem"]] = {}
 
 
@@ -125,7 +127,7 @@ class PlanningSystem(nn.Module):
             x = td.get(key)
             if x.shape[-1] != self.obs_dim:
                 raise ValueError(f"{key} has width {x.shape[-1]}, but this {self.system_name} model was trained on width {self.obs_dim}")
-            if not torch.isfinite(x).all():
+            if not all_finite(x):
                 raise ValueError(f"{key} contains NaN or inf values")
         if "observation" in td.keys() and "goal_observation" in td.keys():
             if td["observation"].shape != td["goal_observation"].shape:

@@ -1,0 +1,31 @@
+"""Whether a tensor holds no NaN or inf, in one read-only pass.
+
+The input checks run on every planning and walkthrough batch (``[1024, 4, 3200]`` clips, 13 M values).
+``torch.isfinite(x).all()`` writes a boolean tensor as large as ``x`` and reads it again (76 ms for those
+clips on one CPU thread); :func:`all_finite` sums ``x`` instead (2.2 ms): a NaN or an inf anywhere makes
+the sum NaN or inf (``inf + -inf`` is NaN), and only when the sum is not finite, which finite values can
+also give by overflowing, does it look at every value. The answer is exact either way.
+
+Examples:
+    >>> import torch
+    >>> all_finite(torch.tensor([1.0, 2.0])), all_finite(torch.tensor([1.0, float("nan")]))
+    (True, False)
+    >>> all_finite(torch.tensor([3e38, 3e38]))   # the sum overflows; every value is finite
+    True
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["all_finite"]
+
+
+def all_finite(value: torch.Tensor) -> bool:
+    """True when ``value`` has no NaN or inf (a sum, then an element-wise check only if the sum is not finite)."""
+    if value.numel() == 0 or not (value.is_floating_point() or value.is_complex()):
+        return True
+    value = value.detach()
+    if bool(torch.isfinite(value.sum())):
+        return True
+    return bool(torch.isfinite(value).all())
