@@ -1,8 +1,8 @@
 # Compare every system of the paper on the same data and seeds (recipes/compare.py):
 # Table 1 (procedure planning: SR, mAcc, mIoU) and Table 2 (walkthrough: Hamming, pairwise accuracy).
-# Presets (configs/compare/): full (default; on a 2-core CPU about 32 min without the diffusion planner,
-# 'planning_systems=[...]' without diffusion, and hours with it), quick (about 2 min measured on a 2-core
-# CPU: 117 s by the recipe's clock, 124 s for the whole command, medians of 5), smoke (seconds; tests).
+# Presets (configs/compare/): full (default; on a 2-core CPU about 31 min without the diffusion planner,
+# 'planning_systems=[...]' without diffusion, and hours with it), quick (under 2 min measured on a 2-core
+# CPU: 111 s by the recipe's clock, 117 s for the whole command, medians of 5), smoke (seconds; tests).
 # Figures: docs/planning.md, "Speed".
 defaults:
   - data: default        # curation options (configs/data/default.yaml) + data.cache_root

@@ -105,3 +105,11 @@ def test_system_steps_benchmark_smoke(tmp_path):
     assert set(result["systems"]) == {"causal_infogan"}
     for row in result["systems"].values():
         assert row["losses_equal"] is True and row["new_step_s"] > 0 and row["baseline_step_s"] > 0
+
+
+def test_batch_ops_benchmark_smoke(tmp_path):
+    out = tmp_path / "ops.json"
+    run("batch_ops.py", "--scale", "0.01", "--calls", "1", "--repeats", "1", "--out", str(out), tmp_path=tmp_path)
+    result = json.loads(out.read_text())
+    rows = [*result["input_check"].values(), *result["pick_steps"].values(), result["window_goal"]]
+    assert len(rows) == 5 and all(row["same_result"] and row["old_ms"] > 0 and row["new_ms"] > 0 for row in rows)

@@ -1,10 +1,11 @@
 """Whether a tensor holds no NaN or inf, in one read-only pass.
 
 The input checks run on every planning and walkthrough batch (``[1024, 4, 3200]`` clips, 13 M values).
-``torch.isfinite(x).all()`` writes a boolean tensor as large as ``x`` and reads it again (76 ms for those
-clips on one CPU thread); :func:`all_finite` sums ``x`` instead (2.2 ms): a NaN or an inf anywhere makes
-the sum NaN or inf (``inf + -inf`` is NaN), and only when the sum is not finite, which finite values can
-also give by overflowing, does it look at every value. The answer is exact either way.
+``torch.isfinite(x).all()`` writes a boolean tensor as large as ``x`` and reads it again (84 ms for those
+clips on one CPU thread, ``benchmarks/batch_ops.py``). :func:`all_finite` sums ``x`` instead (4.4 ms): a
+NaN or an inf anywhere makes the sum NaN or inf (``inf + -inf`` is NaN). Only when the sum is not finite,
+which finite values can also give by overflowing, does it look at every value. The answer is exact
+either way.
 
 Examples:
     >>> import torch
