@@ -47,8 +47,8 @@ from torch.func import functional_call
 
 from ddn_rl.baselines.common import FeatureStandardizer, check_clips, require_positive, resolve_config, window_clips
 from ddn_rl.modules import mlp
-from ddn_rl.utils.indexing import take_steps
 from ddn_rl.systems.base import PlanningSystem, register_system
+from ddn_rl.utils.indexing import take_steps
 
 __all__ = ["CausalInfoGANSystem", "gaussian_log_prob"]
 

@@ -562,7 +562,7 @@ class CrossTaskPlanning(BaseDatasetExperienceReplay):
         first[:, 0] = True
         next_obs = flat["next", "observation"]
         # every step's goal is the window's last observation: one [B, 1, D] copy, expanded (not a [B, T, D] one;
-        # an in-place write to it fails instead of changing the other steps)
+        # an in-place op on the whole tensor fails, and a write to one step's goal is every step's)
         goal = next_obs[:, -1:].clone().expand_as(next_obs)
         steps = torch.arange(T).expand(B, T).clone()
         out = {

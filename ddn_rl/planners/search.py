@@ -61,9 +61,9 @@ from typing import Any
 import torch
 
 from ddn_rl.envs.latent import squared_distance
-from ddn_rl.utils.finite import all_finite
 from ddn_rl.envs.score import GOAL_TERMS, MODES, SCORES, PlanScore
 from ddn_rl.modules.dynamics import ScratchMemory, broadcasts_to
+from ddn_rl.utils.finite import all_finite
 
 __all__ = ["MODES", "EXPANSIONS", "SCORES", "GOAL_TERMS", "LatentSearch", "PlanningInputError", "SearchStart", "resolve_mode"]
 

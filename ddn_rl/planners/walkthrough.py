@@ -41,9 +41,9 @@ import math
 
 import torch
 
-from ddn_rl.utils.finite import all_finite
 from ddn_rl.planners.ordering import exact_ordering
 from ddn_rl.planners.search import LatentSearch, PlanningInputError, positive_int, resolve_mode
+from ddn_rl.utils.finite import all_finite
 
 __all__ = ["WalkthroughPlanner", "MAX_WALKTHROUGH_CLIPS"]
 

@@ -1,4 +1,4 @@
-"""Whether a tensor holds no NaN or inf, in one read-only pass.
+"""Whether a tensor holds no NaN or inf: one read-only pass when it has none.
 
 The input checks run on every planning and walkthrough batch (``[1024, 4, 3200]`` clips, 13 M values).
 ``torch.isfinite(x).all()`` writes a boolean tensor as large as ``x`` and reads it again (84 ms for those
