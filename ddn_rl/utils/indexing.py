@@ -3,7 +3,7 @@
 ``torch.take_along_dim(values, index[..., None], dim=1)`` broadcasts the ``[B, K, 1]`` index over the
 feature dimension, so on a CPU it builds and reads an int64 index as large as its output (for the
 walkthrough's ``[1024, 4, 3200]`` clips: a 105 MB index). :func:`take_steps` gives the same tensor with one
-``index_select`` over the flattened rows: 31 against 130 ms for those clips, 0.37 against 3.9 ms for
+``index_select`` over the flattened rows: 17 against 111 ms for those clips, 0.29 against 3.0 ms for
 causal InfoGAN's ``[256, 1]`` picks of ``[256, 3, 3200]`` (one thread, ``benchmarks/batch_ops.py``). It
 copies the same elements, so the values are equal bit for bit.
 
