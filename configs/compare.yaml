@@ -57,9 +57,10 @@ logger:
 
 # {system: {data option: value}}: storage options for one system's copy of the same windows (checked:
 # same windows, actions and observations). UAAA's recogniser runs over the frames of the start
-# observation; storing frames makes every batch ~10x more expensive, so only UAAA reads them.
+# observation; storing frames makes every batch ~10x more expensive, so only UAAA reads them, and its
+# batches carry the start observation's frames alone (batch_frames: start, a sixth of them at T = 3).
 data_overrides:
-  uaaa: {keep_frames: true}
+  uaaa: {keep_frames: true, batch_frames: start}
 
 hydra:
   searchpath:           # the model presets and structured configs the package ships (ddn_rl/conf)

@@ -82,7 +82,7 @@ def make_splits(data_cfg: Mapping[str, Any], horizon: int, batch_size: int, cach
     release = release if release is not None else load_release(curation)
     return {
         split: CrossTaskPlanning(split, horizon=horizon, config=curation, root=cache_root, batch_size=batch_size, progress=progress,
-                                 release=release)
+                                 release=release, batch_frames=data_cfg.get("batch_frames", "all"))
         for split in splits
     }
 

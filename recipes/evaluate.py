@@ -101,7 +101,8 @@ def make_test_data(cfg: DictConfig, checkpoint: Path, payload):
         raise ValueError(f"horizon: the checkpoint plans {payload['system']['horizon']} steps but the data are for {horizon}")
     curation = build_config(CurationConfig, {**OmegaConf.to_container(data_cfg, resolve=True), "cache_root": cache_root}, "data", ignore=NON_CURATION_KEYS)
     root = hydra.utils.to_absolute_path(cache_root) if cache_root else None
-    data = CrossTaskPlanning(cfg.split, horizon=horizon, config=curation, root=root, batch_size=int(cfg.batch_size))
+    data = CrossTaskPlanning(cfg.split, horizon=horizon, config=curation, root=root, batch_size=int(cfg.batch_size),
+                             batch_frames=data_cfg.get("batch_frames", "all"))
     data.curation_config = curation  # what results.json records as the data actually used
     data.options_from = "training run config" if run_cfg is not None else "command line (data.*)"
     return data

@@ -96,9 +96,12 @@ def make_datasets(cfg: DictConfig, ctx):
     local_batch = cfg.batch_size // ctx.world_size
 
     def build():
+        frames = cfg.data.get("batch_frames", "all")
         train = CrossTaskPlanning("train", horizon=cfg.horizon, config=curation, root=root, batch_size=local_batch,
-                                  shard=(ctx.rank, ctx.world_size), seed=cfg.seed, progress=cfg.progress and ctx.is_main)
-        val = CrossTaskPlanning("val", horizon=cfg.horizon, config=curation, root=root, batch_size=cfg.optim.val_batch_size)
+                                  shard=(ctx.rank, ctx.world_size), seed=cfg.seed, progress=cfg.progress and ctx.is_main,
+                                  batch_frames=frames)
+        val = CrossTaskPlanning("val", horizon=cfg.horizon, config=curation, root=root, batch_size=cfg.optim.val_batch_size,
+                                batch_frames=frames)
         return train, val
 
     if ctx.is_main:  # rank 0 curates a cold cache once; the others then load it

@@ -190,6 +190,43 @@ def test_load_dataset_and_keep_frames(setup):
     torch.testing.assert_close(batch["observation_frames"].mean(2), batch["observation"])
 
 
+def test_batch_frames_start_carries_the_start_frames_alone(setup):
+    """batch_frames='start': the same windows, every other entry bit for bit, and the first observation's frames
+    alone, in the strides every step's frames had (a model's kernels see the same layout); planning queries and
+    UAAA read them where they read step 0's frames."""
+    from ddn_rl.baselines.common import frames_of_start
+    from ddn_rl.baselines.uaaa import UAAASystem
+    from ddn_rl.data.dataset import START_FRAMES_KEY
+    from ddn_rl.data.queries import planning_query
+
+    config, cache = setup
+    config = config.replace(keep_frames=True)
+    every = CrossTaskPlanning("train", horizon=T, config=config, root=cache, batch_size=6, seed=2)
+    start = CrossTaskPlanning("train", horizon=T, config=config, root=cache, batch_size=6, seed=2, batch_frames="start")
+    assert start.cache_path == every.cache_path  # not a curation option: the same cache entry
+    torch.manual_seed(0)
+    uaaa = UAAASystem(every.obs_dim, every.num_actions, T, {"hidden_dim": 16, "recognizer_hidden": 8, "rnn_hidden": 8})
+    for a, b in [(every.sample(), start.sample()) for _ in range(3)] + [(every.get_windows(torch.tensor([4, 1])),
+                                                                          start.get_windows(torch.tensor([4, 1])))]:
+        assert _keys(b) == set(WINDOW_KEYS) | {START_FRAMES_KEY}
+        assert all(torch.equal(a[k], b[k]) for k in WINDOW_KEYS)
+        frames = b[START_FRAMES_KEY]
+        assert frames.shape == a["observation_frames"].shape and frames.stride(1) == 0
+        assert torch.equal(frames[:, 0], a["observation_frames"][:, 0])
+        assert frames[:, 0].stride() == a["observation_frames"][:, 0].stride()
+        assert torch.equal(frames_of_start(b), frames_of_start(a))
+        qa, qb = planning_query(a), planning_query(b)
+        assert set(qb.keys()) == set(qa.keys()) and torch.equal(qb["observation_frames"], qa["observation_frames"])
+        la, lb = uaaa.loss(a), uaaa.loss(b)
+        assert all(torch.equal(la[k], lb[k]) for k in la.keys())  # bit for bit: the same values in the same layout
+    for windows in start.iter_windows(4):
+        assert START_FRAMES_KEY in windows.keys() and "observation_frames" not in windows.keys()
+    with pytest.raises(ConfigError, match="data.batch_frames: 'start' needs data.keep_frames=true"):
+        CrossTaskPlanning("train", horizon=T, config=config.replace(keep_frames=False), root=cache, batch_frames="start")
+    with pytest.raises(ConfigError, match="data.batch_frames: expected one of all, start, got 'first'"):
+        CrossTaskPlanning("train", horizon=T, config=config, root=cache, batch_frames="first")
+
+
 def test_second_construction_loads_the_cache(setup, monkeypatch, caplog):
     config, cache = setup
     first = CrossTaskPlanning("test", horizon=T, config=config, root=cache)

@@ -31,6 +31,8 @@ features_root: null       # real: the folder that holds crosstask_features/<vid>
 standin_seed: 0           # seed of the stand-in renderer
 missing_features: error   # a video without a feature file: error | skip (counted in the report)
 keep_frames: false        # also store the un-reduced frames as observation_frames [frames, 3200]
+batch_frames: all         # with keep_frames: all (every step's frames in a batch) | start (the first observation's
+                          # alone, start_observation_frames; UAAA reads no other). Not a curation option
 video_fraction: 1.0       # keep this share of each task's videos (fixed nested subset; benchmarks)
 min_videos_per_task: 0    # with video_fraction < 1: at least this many of each task's videos (small datasets)
 max_videos: null          # keep at most this many videos (same fixed order; smoke runs)

@@ -90,11 +90,15 @@ def frames_of_start(td, frames_key: str = "observation_frames") -> torch.Tensor:
     """The frames of the start observation, ``[B, F, D_frame]``.
 
     ``td`` is a planning query (batch ``[B]``: ``observation_frames [B, F, D]``) or a window batch
-    (``[B, T]``: ``observation_frames [B, T, F, D]``, the start is step 0). Without frames the start
-    observation is one frame: ``observation[:, None]``.
+    (``[B, T]``: ``observation_frames [B, T, F, D]``, the start is step 0, or ``start_observation_frames``,
+    the start's frames alone: ``batch_frames="start"``). Without frames the start observation is one
+    frame: ``observation[:, None]``.
     """
     batch_dims = len(td.batch_size)
-    if frames_key in td.keys():
+    keys = td.keys()
+    if batch_dims == 2 and isinstance(frames_key, str) and f"start_{frames_key}" in keys:
+        frames_key = f"start_{frames_key}"
+    if frames_key in keys:
         frames = td.get(frames_key)
         if batch_dims == 2:
             frames = frames[:, 0]

@@ -161,7 +161,7 @@ _CHOICES = {
     "missing_features": ("error", "skip"),
 }
 #: Keys of a ``data:`` mapping that are not curation options (read by the dataset, ignored here).
-NON_CURATION_KEYS = ("cache_root",)
+NON_CURATION_KEYS = ("cache_root", "batch_frames")
 _PATH_KEYS = ("annotations_root", "features_root", "split_root")
 
 
@@ -359,12 +359,14 @@ class CurationConfig:
 
 @dataclass
 class DataConfig(CurationConfig):
-    """The recipes' ``data`` section (``configs/data/*.yaml``, hydra's ``data/base``): every curation option
-    and ``cache_root``, where the curated datasets are cached (``null``: ``$DDN_RL_CACHE`` or
-    ``~/.cache/ddn_rl``; not a curation option, so not part of the cache key). The library builds the
-    curation options alone: ``build_config(CurationConfig, cfg.data, "data", ignore=NON_CURATION_KEYS)``."""
+    """The recipes' ``data`` section (``configs/data/*.yaml``, hydra's ``data/base``): every curation option,
+    ``cache_root``, where the curated datasets are cached (``null``: ``$DDN_RL_CACHE`` or
+    ``~/.cache/ddn_rl``), and ``batch_frames``, what a batch carries of the stored frames (``all`` | ``start``,
+    ``CrossTaskPlanning``); neither is a curation option, so neither is part of the cache key. The library
+    builds the curation options alone: ``build_config(CurationConfig, cfg.data, "data", ignore=NON_CURATION_KEYS)``."""
 
     cache_root: str | None = None
+    batch_frames: str = "all"
 
 
 def _is_int(x) -> bool:

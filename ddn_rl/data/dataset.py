@@ -11,7 +11,9 @@ the keys of ``docs/architecture.md``:
 last step, repeated over T), ``action``, ``prev_action`` (start token ``A`` at k = 0), ``task``,
 ``episode``, ``window``, ``step_count``, ``is_init`` ``[B, T, 1]``, ``("next", "done"|"terminated"|
 "truncated")`` ``[B, T, 1]`` (True at k = T-1), plus ``observation_frames`` / ``("next",
-"observation_frames")`` with ``keep_frames``. For TorchRL's offline-RL losses a batch also carries
+"observation_frames")`` ``[B, T, F, D]`` with ``keep_frames`` (with ``batch_frames="start"`` instead only
+``start_observation_frames``: the frames of the window's first observation, one ``[B, 1, F, D]`` gather
+expanded over the steps, for a system that reads no other). For TorchRL's offline-RL losses a batch also carries
 ``("next", "reward")`` ``[B, T, 1]`` (-1 per step, 0 on the step that reaches the goal: the last) and
 ``("next", "goal_observation"|"prev_action"|"step_count")``, computed when a batch is cut, not cached
 (:func:`~ddn_rl.data.queries.offline_rl_entries`).
@@ -111,6 +113,13 @@ CACHE_LAYOUT_VERSION = 2
 #: ``$DDN_RL_CACHE_VERIFY`` picks the default checksum verification of a load (``sampled``).
 VERIFY_ENV = "DDN_RL_CACHE_VERIFY"
 _TD_META = "meta.json"  # tensordict's own description of a memmapped folder (plain JSON; never loaded by us)
+
+#: What a window batch carries of the stored frames (``batch_frames``): every step's observation and next
+#: observation frames, or the first observation's alone (``start_observation_frames``).
+BATCH_FRAMES = ("all", "start")
+#: The frame entries of the stored rows, and the batch entry of the window's start frames.
+FRAME_KEYS = ("observation_frames", ("next", "observation_frames"))
+START_FRAMES_KEY = "start_observation_frames"
 
 #: The keys of a window batch (``docs/architecture.md``), besides the optional frames.
 WINDOW_KEYS = (
@@ -379,6 +388,10 @@ class CrossTaskPlanning(BaseDatasetExperienceReplay):
         release: the parsed annotations of ``config`` (default: parsed here, see
             :func:`~ddn_rl.data.releases.load_release`); pass one to share a parse across the splits
             and storage variants of the same annotations (it is only read).
+        batch_frames: with ``config.keep_frames``, what a batch carries of the frames: ``'all'`` (default:
+            ``observation_frames`` and ``("next", "observation_frames")`` of every step) or ``'start'``
+            (``start_observation_frames`` alone, the first observation's: a sixth of the frame rows at
+            T = 3; the rest of the batch is the same). Not a curation option: the cache entry is the same.
     """
 
     def __init__(
@@ -400,6 +413,7 @@ class CrossTaskPlanning(BaseDatasetExperienceReplay):
         prefetch: int | None = None,
         verify: str | None = None,
         release: CrossTaskRelease | AnnotatedRelease | None = None,
+        batch_frames: str = "all",
     ):
         if split not in SPLITS:
             raise ConfigError(f"split: {split!r} is not one of {', '.join(map(repr, SPLITS))}")
@@ -408,6 +422,11 @@ class CrossTaskPlanning(BaseDatasetExperienceReplay):
         if not isinstance(batch_size, int) or batch_size < 1:
             raise ConfigError(f"batch_size: expected an integer >= 1, got {batch_size!r}")
         self.config = config if config is not None else CurationConfig()
+        if batch_frames not in BATCH_FRAMES:
+            raise ConfigError(f"data.batch_frames: expected one of {', '.join(BATCH_FRAMES)}, got {batch_frames!r}")
+        if batch_frames == "start" and not self.config.keep_frames:
+            raise ConfigError("data.batch_frames: 'start' needs data.keep_frames=true (no frames are stored without it)")
+        self.batch_frames = batch_frames
         self.root = resolve_cache_root(root)
         verify = _default_verify(verify)
         if release is not None and getattr(release, "dataset", self.config.dataset) != self.config.dataset:
@@ -428,6 +447,10 @@ class CrossTaskPlanning(BaseDatasetExperienceReplay):
             raise ConfigError(f"shard: expected (rank, world_size) with 0 <= rank < world_size, got {shard!r}")
         self.shard = (rank, world)
         self._windows_per_batch = batch_size
+        self._start_frames = None
+        if batch_frames == "start":  # the storage leaves the frames out; _to_windows gathers the start's alone
+            self._start_frames = data.get(FRAME_KEYS[0])
+            data = data.exclude(*FRAME_KEYS)
         sampler = self._window_sampler(sampler, seed)
         super().__init__(
             storage=RowGatherStorage(data),
@@ -581,9 +604,17 @@ class CrossTaskPlanning(BaseDatasetExperienceReplay):
             ("next", "truncated"): last.clone(),
             **offline_rl_entries(goal, action, steps, last),
         }
-        if "observation_frames" in flat.keys():
-            out["observation_frames"] = flat["observation_frames"]
-            out[("next", "observation_frames")] = flat["next", "observation_frames"]
+        if self._start_frames is not None:
+            # step 0 of a [B, T, F, D] buffer (the rest never written nor shown): the strides every step's frames
+            # had, so a model sees the same input layout (Linear takes another kernel on a contiguous [B, F, D]
+            # input, and its results would move in the last bit)
+            src = self._start_frames
+            start = torch.empty(B, T, *src.shape[1:], dtype=src.dtype)
+            torch.index_select(src, 0, rows[:, 0], out=start[:, 0])
+            out[START_FRAMES_KEY] = start[:, :1].expand_as(start)
+        elif FRAME_KEYS[0] in flat.keys():
+            for key in FRAME_KEYS:
+                out[key] = flat[key]
         return TensorDict(out, batch_size=[B, T])
 
     def sample(self, batch_size: int | None = None, return_info: bool = False):

@@ -46,7 +46,12 @@ def planning_query(batch, extra_keys=()) -> TensorDict:
     )
     keys = batch.keys()
     for key in OPTIONAL_QUERY_KEYS:
-        if key in keys and key not in extra_keys:
+        if key in extra_keys:
+            continue
+        start = f"start_{key}"  # a batch that carries the start's frames alone (batch_frames="start")
+        if start in keys:
+            td[key] = batch[start][:, 0]
+        elif key in keys:
             td[key] = batch[key][:, 0]
     for key in extra_keys:  # used by tests (oracles) and by systems that need more than start and goal
         td[key] = batch["action"] if key == "_gt" else batch[key][:, 0]
