@@ -10,10 +10,15 @@ result (bit for bit, or the same answer):
   causal InfoGAN's picked pair (``[256, 3, 3200]`` by ``[256, 1]``): ``torch.take_along_dim`` with the
   index broadcast over the features against :func:`ddn_rl.utils.indexing.take_steps`;
 - ``window_goal``: a ``[256, 3]`` batch's goal, the window's last next-observation for every step:
-  a ``[B, T, D]`` copy against one ``[B, 1, D]`` copy expanded (what ``CrossTaskPlanning`` batches hold).
+  a ``[B, T, D]`` copy against one ``[B, 1, D]`` copy expanded (what ``CrossTaskPlanning`` batches hold);
+- ``window_frames``: UAAA's training batch (``sample()`` of 256 windows of the comparison's T = 3 training
+  split with its frames kept): every step's frames (``batch_frames="all"``) against the start's alone
+  (``"start"``, what the comparison gives UAAA); the same windows, every other entry and the start's
+  frames equal. The split is curated into the cache on first use (about a minute); ``--toy-data`` uses a
+  small generated release instead (smoke runs).
 
     python benchmarks/batch_ops.py                  # benchmarks/results/batch_ops.json
-    python benchmarks/batch_ops.py --scale 0.05 --calls 2 --repeats 1 --out /tmp/ops.json   # a smoke run
+    python benchmarks/batch_ops.py --scale 0.05 --calls 2 --repeats 1 --toy-data --out /tmp/ops.json   # a smoke run
 """
 
 from __future__ import annotations
@@ -52,11 +57,40 @@ def compare(old, new, same, calls: int, repeats: int) -> dict:
             "ms": {k: [t * 1e3 for t in v] for k, v in times.items()}}
 
 
+def frame_batches(batch: int, toy: bool):
+    """UAAA's ``sample()`` with every step's frames and with the start's alone, and their check."""
+    import atexit
+    import shutil
+    import tempfile
+
+    from ddn_rl.data.curation import CurationConfig
+    from ddn_rl.data.dataset import START_FRAMES_KEY, WINDOW_KEYS, CrossTaskPlanning
+
+    root = None
+    config = CurationConfig(keep_frames=True)  # the comparison's data (configs/data/default.yaml) with frames
+    if toy:
+        from ddn_rl.data.toy import write_toy_release
+
+        tmp = Path(tempfile.mkdtemp(prefix="batch-ops-"))
+        atexit.register(shutil.rmtree, tmp, True)
+        release = write_toy_release(tmp / "release", num_tasks=3, videos_per_task=8, min_segments=3, max_segments=9, seed=1)
+        config, root = CurationConfig(annotations_root=str(release), split="random", vocabulary=133, keep_frames=True), tmp / "cache"
+    every = CrossTaskPlanning("train", horizon=3, config=config, root=root, batch_size=batch, seed=0)
+    start = CrossTaskPlanning("train", horizon=3, config=config, root=root, batch_size=batch, seed=0, batch_frames="start")
+
+    def same(a, b) -> bool:  # the first call of each: the same windows (the two samplers are seeded alike)
+        return (all(torch.equal(a[k], b[k]) for k in WINDOW_KEYS)
+                and torch.equal(a["observation_frames"][:, 0], b[START_FRAMES_KEY][:, 0]))
+
+    return every.sample, start.sample, same
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--calls", type=int, default=10, help="calls per turn")
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--scale", type=float, default=1.0, help="batch sizes times this (a smoke run: small)")
+    parser.add_argument("--toy-data", action="store_true", help="window_frames on a small generated release (smoke runs)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -87,11 +121,12 @@ def main(argv=None) -> dict:
         },
         "window_goal": compare(lambda: after[:, -1:].expand_as(after).clone(), lambda: after[:, -1:].clone().expand_as(after),
                                torch.equal, args.calls, args.repeats),
+        "window_frames": compare(*frame_batches(train_b, args.toy_data), args.calls, args.repeats),
     }
     result = {
         "benchmark": "per-batch operations, the library's form against the one it replaced (benchmarks/batch_ops.py)",
         **rows,
-        "_run": {"calls_per_turn": args.calls, "repeats": args.repeats, "scale": args.scale, "threads": 1,
+        "_run": {"calls_per_turn": args.calls, "repeats": args.repeats, "scale": args.scale, "threads": 1, "toy_data": args.toy_data,
                  "walkthrough_batch": walk_b, "training_batch": train_b, "torch": torch.__version__,
                  "machine": platform.machine(), "cpu_count": os.cpu_count(),
                  "load_average_before": load_before, "load_average_after": os.getloadavg()[0]},

@@ -109,7 +109,7 @@ def test_system_steps_benchmark_smoke(tmp_path):
 
 def test_batch_ops_benchmark_smoke(tmp_path):
     out = tmp_path / "ops.json"
-    run("batch_ops.py", "--scale", "0.01", "--calls", "1", "--repeats", "1", "--out", str(out), tmp_path=tmp_path)
+    run("batch_ops.py", "--scale", "0.01", "--calls", "1", "--repeats", "1", "--toy-data", "--out", str(out), tmp_path=tmp_path)
     result = json.loads(out.read_text())
-    rows = [*result["input_check"].values(), *result["pick_steps"].values(), result["window_goal"]]
-    assert len(rows) == 5 and all(row["same_result"] and row["old_ms"] > 0 and row["new_ms"] > 0 for row in rows)
+    rows = [*result["input_check"].values(), *result["pick_steps"].values(), result["window_goal"], result["window_frames"]]
+    assert len(rows) == 6 and all(row["same_result"] and row["old_ms"] > 0 and row["new_ms"] > 0 for row in rows)

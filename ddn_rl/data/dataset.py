@@ -12,7 +12,7 @@ last step, repeated over T), ``action``, ``prev_action`` (start token ``A`` at k
 ``episode``, ``window``, ``step_count``, ``is_init`` ``[B, T, 1]``, ``("next", "done"|"terminated"|
 "truncated")`` ``[B, T, 1]`` (True at k = T-1), plus ``observation_frames`` / ``("next",
 "observation_frames")`` ``[B, T, F, D]`` with ``keep_frames`` (with ``batch_frames="start"`` instead only
-``start_observation_frames``: the frames of the window's first observation, one ``[B, 1, F, D]`` gather
+``start_observation_frames``: the frames of the window's first observation, gathered once a window and
 expanded over the steps, for a system that reads no other). For TorchRL's offline-RL losses a batch also carries
 ``("next", "reward")`` ``[B, T, 1]`` (-1 per step, 0 on the step that reaches the goal: the last) and
 ``("next", "goal_observation"|"prev_action"|"step_count")``, computed when a batch is cut, not cached
@@ -391,7 +391,8 @@ class CrossTaskPlanning(BaseDatasetExperienceReplay):
         batch_frames: with ``config.keep_frames``, what a batch carries of the frames: ``'all'`` (default:
             ``observation_frames`` and ``("next", "observation_frames")`` of every step) or ``'start'``
             (``start_observation_frames`` alone, the first observation's: a sixth of the frame rows at
-            T = 3; the rest of the batch is the same). Not a curation option: the cache entry is the same.
+            T = 3; the rest of the batch is the same, and ``transform`` sees rows without frames). Not a
+            curation option: the cache entry is the same.
     """
 
     def __init__(
