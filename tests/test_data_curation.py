@@ -15,6 +15,7 @@ from ddn_rl.data.curation import (
     NON_CURATION_KEYS,
     ConfigError,
     CurationConfig,
+    DataConfig,
     ObservationWindow,
     Vocabulary,
     assign_splits,
@@ -48,8 +49,9 @@ def test_default_yaml_lists_every_option_with_the_dataclass_defaults():
     data = yaml.safe_load((CONFIGS / "data" / "default.yaml").read_text())
     assert data.pop("defaults") == ["base", "_self_"]  # hydra's data/base: DataConfig, the structured config
     fields = {f.name: f.default for f in dataclasses.fields(CurationConfig)}
-    assert set(data) == set(fields) | {"cache_root"}
-    assert {k: data[k] for k in fields} == fields
+    every = {f.name: f.default for f in dataclasses.fields(DataConfig)}  # and the options that are not curation's
+    assert set(every) - set(fields) == set(NON_CURATION_KEYS) == {"cache_root", "batch_frames"}
+    assert data == every
     assert build_config(CurationConfig, data, "data", ignore=NON_CURATION_KEYS) == CurationConfig()
 
 
