@@ -29,6 +29,7 @@ from typing import Any, Mapping
 import torch
 from torch import nn
 
+from ddn_rl.data.queries import start_entry
 from ddn_rl.utils.config import build_config, config_dict
 from ddn_rl.utils.finite import all_finite
 
@@ -96,8 +97,8 @@ def frames_of_start(td, frames_key: str = "observation_frames") -> torch.Tensor:
     """
     batch_dims = len(td.batch_size)
     keys = td.keys()
-    if batch_dims == 2 and isinstance(frames_key, str) and f"start_{frames_key}" in keys:
-        frames_key = f"start_{frames_key}"
+    if batch_dims == 2 and isinstance(frames_key, str) and start_entry(frames_key) in keys:
+        frames_key = start_entry(frames_key)
     if frames_key in keys:
         frames = td.get(frames_key)
         if batch_dims == 2:

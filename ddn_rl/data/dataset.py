@@ -100,7 +100,7 @@ from .curation import (
 )
 from .feature_sources import make_feature_source
 from .features import FEATURE_DIM, FeatureSource
-from .queries import OFFLINE_RL_KEYS, offline_rl_entries
+from .queries import OFFLINE_RL_KEYS, offline_rl_entries, start_entry
 from .releases import load_release
 from .samplers import WindowSampler
 from .storages import RowGatherStorage
@@ -119,7 +119,7 @@ _TD_META = "meta.json"  # tensordict's own description of a memmapped folder (pl
 BATCH_FRAMES = ("all", "start")
 #: The frame entries of the stored rows, and the batch entry of the window's start frames.
 FRAME_KEYS = ("observation_frames", ("next", "observation_frames"))
-START_FRAMES_KEY = "start_observation_frames"
+START_FRAMES_KEY = start_entry(FRAME_KEYS[0])
 
 #: The keys of a window batch (``docs/architecture.md``), besides the optional frames.
 WINDOW_KEYS = (

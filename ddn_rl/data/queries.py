@@ -25,7 +25,8 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict
 
-__all__ = ["GOAL_REWARD", "OFFLINE_RL_KEYS", "OPTIONAL_QUERY_KEYS", "STEP_REWARD", "offline_rl_entries", "planning_query"]
+__all__ = ["GOAL_REWARD", "OFFLINE_RL_KEYS", "OPTIONAL_QUERY_KEYS", "STEP_REWARD", "offline_rl_entries", "planning_query",
+           "start_entry"]
 
 #: ``("next", "reward")`` of a window step that does not reach the goal, and of the one that does
 STEP_REWARD, GOAL_REWARD = -1.0, 0.0
@@ -34,6 +35,17 @@ OFFLINE_RL_KEYS = (("next", "reward"), ("next", "goal_observation"), ("next", "p
 
 #: per-window inputs passed on to ``plan`` when the data have them (the start's frames, for UAAA)
 OPTIONAL_QUERY_KEYS = ("observation_frames",)
+
+
+def start_entry(key: str) -> str:
+    """The window-batch entry that holds ``key`` of the window's start alone, expanded over the steps
+    (``CrossTaskPlanning(batch_frames="start")``: ``start_observation_frames``).
+
+    Examples:
+        >>> start_entry("observation_frames")
+        'start_observation_frames'
+    """
+    return f"start_{key}"
 
 
 def planning_query(batch, extra_keys=()) -> TensorDict:
@@ -48,7 +60,7 @@ def planning_query(batch, extra_keys=()) -> TensorDict:
     for key in OPTIONAL_QUERY_KEYS:
         if key in extra_keys:
             continue
-        start = f"start_{key}"  # a batch that carries the start's frames alone (batch_frames="start")
+        start = start_entry(key)  # a batch that carries the start's frames alone (batch_frames="start")
         if start in keys:
             td[key] = batch[start][:, 0]
         elif key in keys:
